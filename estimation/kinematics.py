@@ -1,0 +1,311 @@
+"""Piecewise-constant-curvature kinematics, the tendon map and the motor map.
+
+Maths per DESIGN.md section 2 (Webster & Jones 2010), not the seed paper's
+Eqs. (7), (16), (17), which carry typos. Section i has the bending vector
+u_i = theta_i (cos phi_i, sin phi_i); q = (u_1, ..., u_n).
+
+    R(u) = exp([w]x), w = (-u_y, u_x, 0)
+    p(u) = L (c(theta) u_x, c(theta) u_y, s(theta))
+    c = (1 - cos theta) / theta^2,  s = sin theta / theta
+
+c and s are written as functions of theta^2 with Taylor series near 0, so
+values and derivatives are smooth through the straight pose. All frames are
+expressed in the robot base frame (z along the backbone at the base).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+from numpy.typing import NDArray
+
+from estimation.compiled import FastFunction
+from hardware.description import RobotDescription
+
+_SMALL = 1e-6  # theta^2 below which the Taylor series is used [rad^2]
+
+Array = NDArray[np.float64]
+
+
+def _c_of(t2: ca.SX) -> ca.SX:
+    """(1 - cos t) / t^2 as a function of t2 = t^2."""
+    t = ca.sqrt(ca.fmax(t2, _SMALL))
+    series = 0.5 - t2 / 24.0 + t2**2 / 720.0
+    return ca.if_else(t2 < _SMALL, series, (1.0 - ca.cos(t)) / ca.fmax(t2, _SMALL))
+
+
+def _s_of(t2: ca.SX) -> ca.SX:
+    """sin(t) / t as a function of t2 = t^2."""
+    t = ca.sqrt(ca.fmax(t2, _SMALL))
+    series = 1.0 - t2 / 6.0 + t2**2 / 120.0
+    return ca.if_else(t2 < _SMALL, series, ca.sin(t) / t)
+
+
+def _skew(w: ca.SX) -> ca.SX:
+    return ca.vertcat(
+        ca.horzcat(0, -w[2], w[1]),
+        ca.horzcat(w[2], 0, -w[0]),
+        ca.horzcat(-w[1], w[0], 0),
+    )
+
+
+def _vee(m: ca.SX) -> ca.SX:
+    return ca.vertcat(m[2, 1], m[0, 2], m[1, 0])
+
+
+def section_transform(u: ca.SX, length: float | ca.SX) -> tuple[ca.SX, ca.SX]:
+    """Rotation and translation of one constant-curvature arc.
+
+    Args:
+        u: Bending vector (u_x, u_y) [rad].
+        length: Arc length [m].
+
+    Returns:
+        (R, p): 3x3 rotation and 3-vector translation [m] of the arc's end in
+        its start frame.
+    """
+    t2 = u[0] ** 2 + u[1] ** 2
+    c = _c_of(t2)
+    s = _s_of(t2)
+    w = ca.vertcat(-u[1], u[0], 0)
+    k = _skew(w)
+    rot = ca.SX.eye(3) + s * k + c * (k @ k)
+    p = length * ca.vertcat(c * u[0], c * u[1], s)
+    return rot, p
+
+
+@dataclass(frozen=True)
+class DiskIndex:
+    """Where a disk sits.
+
+    Attributes:
+        section: Section index, from 0 at the base [-].
+        fraction: Arc-length fraction within the section (1 = end disk) [-].
+        is_end: Whether this is the section's end disk (which carries the IMU).
+    """
+
+    section: int
+    fraction: float
+    is_end: bool
+
+
+class Kinematics:
+    """PCC kinematics of a robot description, built once in CasADi.
+
+    The symbolic functions (``casadi.Function``) are public for composing into
+    other CasADi graphs; the ``Fast*`` wrappers evaluate them allocation-free.
+
+    Args:
+        desc: The robot description.
+
+    Attributes:
+        desc: The description.
+        n_q: Configuration size, 2 per section [-].
+        disks: One entry per disk, base to tip.
+        f_tip: q -> (p_tip [m], R_tip) with R as a 3x3 matrix.
+        f_disks: q -> (P 3xN [m], R 3x(3N)) of every disk, base to tip.
+        f_ends: q -> (P 3xn [m], R 3x(3n)) of each section's end disk.
+        f_jac_tip: q -> (J_p 3x2n [m/rad], J_w 3x2n [-]) of the tip,
+            with J_w the spatial angular-velocity Jacobian.
+        f_jac_ends: q -> J_w of each end disk stacked (3n x 2n), spatial.
+        f_rp: q -> (roll, pitch) of the tip [rad] and its 2x2n Jacobian.
+        tendon_matrix: A, with Delta = A q the tendon length changes [m].
+        motor_matrix: M, with alpha = M q the motor angles [rad].
+    """
+
+    def __init__(self, desc: RobotDescription) -> None:
+        self.desc = desc
+        n = desc.n_sections
+        self.n_q = 2 * n
+        q = ca.SX.sym("q", self.n_q)
+        rot = ca.SX.eye(3)
+        pos = ca.SX.zeros(3)
+        disk_p: list[ca.SX] = []
+        disk_r: list[ca.SX] = []
+        ends_p: list[ca.SX] = []
+        ends_r: list[ca.SX] = []
+        disks: list[DiskIndex] = []
+        for i, sec in enumerate(desc.sections):
+            u = q[2 * i : 2 * i + 2]
+            for f in sec.disk_fractions:
+                r_f, p_f = section_transform(f * u, f * sec.length)
+                disk_p.append(pos + rot @ p_f)
+                disk_r.append(rot @ r_f)
+                disks.append(DiskIndex(i, f, f == 1.0))
+            r_e, p_e = section_transform(u, sec.length)
+            pos = pos + rot @ p_e
+            rot = rot @ r_e
+            ends_p.append(pos)
+            ends_r.append(rot)
+        tip_p = pos + rot @ ca.vertcat(0, 0, desc.tool_offset)
+        tip_r = rot
+        self.disks = tuple(disks)
+
+        self.f_tip = ca.Function("tip", [q], [tip_p, tip_r], ["q"], ["p", "R"])
+        self.f_disks = ca.Function(
+            "disks", [q], [ca.horzcat(*disk_p), ca.horzcat(*disk_r)], ["q"], ["P", "R"]
+        )
+        self.f_ends = ca.Function(
+            "ends", [q], [ca.horzcat(*ends_p), ca.horzcat(*ends_r)], ["q"], ["P", "R"]
+        )
+        self.f_jac_tip = ca.Function(
+            "jac_tip",
+            [q],
+            [ca.jacobian(tip_p, q), self._ang_jac(tip_r, q)],
+            ["q"],
+            ["Jp", "Jw"],
+        )
+        self.f_jac_ends = ca.Function(
+            "jac_ends", [q], [ca.vertcat(*[self._ang_jac(r, q) for r in ends_r])], ["q"], ["Jw"]
+        )
+        roll = ca.atan2(tip_r[2, 1], tip_r[2, 2])
+        pitch = ca.asin(ca.fmin(ca.fmax(-tip_r[2, 0], -1.0), 1.0))
+        rp = ca.vertcat(roll, pitch)
+        self.f_rp = ca.Function("rp", [q], [rp, ca.jacobian(rp, q)], ["q"], ["rp", "J"])
+
+        self.tendon_matrix = tendon_matrix(desc)
+        self.motor_matrix = motor_matrix(desc)
+        self.fast_tip = FastFunction(self.f_tip)
+        self.fast_jac_tip = FastFunction(self.f_jac_tip)
+
+    @staticmethod
+    def _ang_jac(rot: ca.SX, q: ca.SX) -> ca.SX:
+        # [w]x = dR/dq_k R^T per column k: spatial angular velocity per unit qdot_k.
+        cols = [_vee(ca.jacobian(ca.vec(rot), q[k]).reshape((3, 3)) @ rot.T) for k in
+                range(q.numel())]
+        return ca.horzcat(*cols)
+
+    # numpy conveniences (allocate; not for the 1 kHz path)
+    def tip(self, q: Array) -> tuple[Array, Array]:
+        """Tip position [m] and rotation of configuration ``q``."""
+        p, r = self.f_tip(np.asarray(q, float))
+        return np.asarray(p).ravel(), np.asarray(r)
+
+    def disk_frames(self, q: Array) -> tuple[Array, Array]:
+        """Positions (N, 3) [m] and rotations (N, 3, 3) of every disk."""
+        p, r = self.f_disks(np.asarray(q, float))
+        pa = np.asarray(p).T
+        ra = np.asarray(r).reshape(3, -1, 3, order="F").transpose(1, 0, 2)
+        return pa, np.ascontiguousarray(ra)
+
+    def end_frames(self, q: Array) -> tuple[Array, Array]:
+        """Positions (n, 3) [m] and rotations (n, 3, 3) of each section's end disk."""
+        p, r = self.f_ends(np.asarray(q, float))
+        pa = np.asarray(p).T
+        ra = np.asarray(r).reshape(3, -1, 3, order="F").transpose(1, 0, 2)
+        return pa, np.ascontiguousarray(ra)
+
+    def jacobians(self, q: Array) -> tuple[Array, Array]:
+        """Tip position Jacobian [m/rad] and spatial angular-velocity Jacobian."""
+        jp, jw = self.f_jac_tip(np.asarray(q, float))
+        return np.asarray(jp), np.asarray(jw)
+
+    def backbone(self, q: Array, per_section: int = 15) -> Array:
+        """Backbone points (K, 3) [m], base included, for drawing."""
+        pts = [np.zeros(3)]
+        rot = np.eye(3)
+        pos = np.zeros(3)
+        for i, sec in enumerate(self.desc.sections):
+            u = np.asarray(q[2 * i : 2 * i + 2], float)
+            for j in range(1, per_section + 1):
+                f = j / per_section
+                r_f, p_f = arc_np(f * u, f * sec.length)
+                pts.append(pos + rot @ p_f)
+            r_e, p_e = arc_np(u, sec.length)
+            pos = pos + rot @ p_e
+            rot = rot @ r_e
+        return np.array(pts)
+
+
+def arc_np(u: Array, length: float) -> tuple[Array, Array]:
+    """Numpy twin of :func:`section_transform` (rotation, translation [m])."""
+    ux, uy = float(u[0]), float(u[1])
+    t2 = ux * ux + uy * uy
+    if t2 < _SMALL:
+        c = 0.5 - t2 / 24.0 + t2 * t2 / 720.0
+        s = 1.0 - t2 / 6.0 + t2 * t2 / 120.0
+    else:
+        t = math.sqrt(t2)
+        c = (1.0 - math.cos(t)) / t2
+        s = math.sin(t) / t
+    k = np.array([[0.0, 0.0, ux], [0.0, 0.0, uy], [-ux, -uy, 0.0]])
+    rot = np.eye(3) + s * k + c * (k @ k)
+    return rot, length * np.array([c * ux, c * uy, s])
+
+
+def tendon_matrix(desc: RobotDescription) -> Array:
+    """The linear tendon map A, Delta = A q.
+
+    Tendon k of section s at angle sigma_k and radius r_k changes length by
+    Delta_k = -r_k sum_{j <= s} (u_jx cos sigma_k + u_jy sin sigma_k): it is
+    shortened by bending toward it in its own section and in every proximal
+    section it passes through.
+
+    Args:
+        desc: The robot description.
+
+    Returns:
+        A with one row per tendon (sections in order) and 2n columns [m/rad].
+    """
+    rows = []
+    n = desc.n_sections
+    for s, sec in enumerate(desc.sections):
+        for sigma in sec.tendon_angles:
+            row = np.zeros(2 * n)
+            for j in range(s + 1):
+                row[2 * j] = -sec.tendon_radius * math.cos(sigma)
+                row[2 * j + 1] = -sec.tendon_radius * math.sin(sigma)
+            rows.append(row)
+    return np.array(rows)
+
+
+def motor_matrix(desc: RobotDescription) -> Array:
+    """The motor map M, alpha = M q (block lower-triangular).
+
+    A push-pull motor winds tendon k (shortening it by rho alpha) and releases
+    tendon k + n/2 by the same amount; an independent motor winds one tendon.
+    In both cases alpha = -Delta_k / rho.
+
+    Args:
+        desc: The robot description.
+
+    Returns:
+        M with one row per motor and 2n columns [rad/rad].
+    """
+    a = tendon_matrix(desc)
+    rho = desc.motors.spool_radius
+    rows = []
+    base = 0
+    for sec in desc.sections:
+        for k in range(sec.motors):
+            rows.append(-a[base + k] / rho)
+        base += sec.tendons
+    return np.array(rows)
+
+
+def motor_tendons(desc: RobotDescription) -> list[tuple[int, int | None]]:
+    """For each motor, the tendon it winds and the one it releases (or None)."""
+    out: list[tuple[int, int | None]] = []
+    base = 0
+    for sec in desc.sections:
+        for k in range(sec.motors):
+            out.append((base + k, base + k + sec.tendons // 2 if sec.actuation == "push_pull"
+                        else None))
+        base += sec.tendons
+    return out
+
+
+def to_theta_phi(q: Array) -> tuple[Array, Array]:
+    """Bending angles theta [rad] and directions phi [rad] from q (display only)."""
+    u = np.asarray(q, float).reshape(-1, 2)
+    return np.hypot(u[:, 0], u[:, 1]), np.arctan2(u[:, 1], u[:, 0])
+
+
+def from_theta_phi(theta: Array, phi: Array) -> Array:
+    """q from bending angles [rad] and directions [rad]."""
+    th = np.asarray(theta, float)
+    ph = np.asarray(phi, float)
+    return np.stack([th * np.cos(ph), th * np.sin(ph)], axis=-1).reshape(*th.shape[:-1], -1)
