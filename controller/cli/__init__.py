@@ -9,13 +9,24 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import sys
 from collections.abc import Sequence
 
 from hardware.errors import TdcrError
 
-#: Command modules, in help order.
-COMMANDS = ("imu_bench",)
+#: Command modules, in help order. A module not present yet is not offered.
+COMMANDS = (
+    "run",
+    "replay",
+    "report",
+    "compare",
+    "workspace",
+    "plant_check",
+    "imu_bench",
+    "ports",
+    "bridge_check",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -25,6 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for mod_name in COMMANDS:
+        if importlib.util.find_spec(f"controller.cli.{mod_name}") is None:
+            continue
         mod = importlib.import_module(f"controller.cli.{mod_name}")
         p = sub.add_parser(mod.NAME, help=mod.HELP, description=mod.HELP)
         mod.add_arguments(p)
