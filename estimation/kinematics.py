@@ -188,14 +188,14 @@ class Kinematics:
         """Positions (N, 3) [m] and rotations (N, 3, 3) of every disk."""
         p, r = self.f_disks(np.asarray(q, float))
         pa = np.asarray(p).T
-        ra = np.asarray(r).reshape(3, -1, 3, order="F").transpose(1, 0, 2)
+        ra = np.asarray(r).reshape(3, -1, 3).transpose(1, 0, 2)
         return pa, np.ascontiguousarray(ra)
 
     def end_frames(self, q: Array) -> tuple[Array, Array]:
         """Positions (n, 3) [m] and rotations (n, 3, 3) of each section's end disk."""
         p, r = self.f_ends(np.asarray(q, float))
         pa = np.asarray(p).T
-        ra = np.asarray(r).reshape(3, -1, 3, order="F").transpose(1, 0, 2)
+        ra = np.asarray(r).reshape(3, -1, 3).transpose(1, 0, 2)
         return pa, np.ascontiguousarray(ra)
 
     def jacobians(self, q: Array) -> tuple[Array, Array]:
