@@ -35,9 +35,9 @@ class FastFunction:
         ]
         self._buf, self._eval = fun.buffer()
         for i, a in enumerate(self.args):
-            self._buf.set_arg(i, memoryview(a))
+            self._buf.set_arg(i, memoryview(a))  # type: ignore[call-arg,arg-type]
         for i, r in enumerate(self.res):
-            self._buf.set_res(i, memoryview(r))
+            self._buf.set_res(i, memoryview(r))  # type: ignore[call-arg,arg-type]
 
     def __call__(self, *inputs: Any) -> list[NDArray[np.float64]]:
         """Evaluate; each given input is copied into its buffer first.
