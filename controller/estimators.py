@@ -1,0 +1,126 @@
+"""All shape estimators side by side, fed from the same sensor frames.
+
+Every run (and every replay) compares them on identical data:
+
+- ``tendon``: q = M^-1 alpha from the motor encoders (the conventional method);
+- ``paper``: the seed paper's EKF per IMU (Algorithm 1 as published), then
+  theta/phi from adjacent disks;
+- ``tdcr``: our single-IMU filter per IMU, then the same multi-IMU step.
+
+The bank calibrates both multi-IMU steps from the straight static window at
+start-up (mean accelerometer reading per IMU and the filters' orientations).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from estimation.imu_ekf import PaperEkf, TdcrFilter
+from estimation.multi_imu import MultiImuShape
+from estimation.tendon import TendonEstimator
+from hardware.description import RobotDescription
+from hardware.messages import SensorFrame
+
+Array = NDArray[np.float64]
+
+#: Estimator names, in report order.
+ESTIMATORS = ("tendon", "paper", "tdcr")
+
+
+class EstimatorBank:
+    """The estimators of one run.
+
+    Args:
+        desc: Robot description.
+        motor_matrix: alpha = M q [rad/rad].
+        rate_hz: Nominal IMU rate, for the first sample's dt [Hz].
+
+    Attributes:
+        q: Latest q (2n,) [rad] per estimator name (views, updated in place).
+        calibrated: Whether the multi-IMU steps are calibrated.
+        samples_rejected: IMU samples refused for NaN/inf or saturation [-].
+        samples_used: IMU samples accepted [-].
+        imu_frames_dropped: Samples the robot reported lost [-].
+    """
+
+    def __init__(self, desc: RobotDescription, motor_matrix: Array, rate_hz: float) -> None:
+        n = desc.n_imus
+        self.n = n
+        self.paper_filters = [PaperEkf() for _ in range(n)]
+        self.tdcr_filters = [TdcrFilter() for _ in range(n)]
+        self.paper_shape = MultiImuShape(n, desc.gravity_in_base)
+        self.tdcr_shape = MultiImuShape(n, desc.gravity_in_base)
+        self.tendon = TendonEstimator(motor_matrix)
+        self._quats_paper = np.zeros((n, 4))
+        self._quats_tdcr = np.zeros((n, 4))
+        self._last_t = np.full(n, np.nan)
+        self._dt0 = 1.0 / rate_hz
+        self._acc_sum = np.zeros((n, 3))
+        self._acc_count = np.zeros(n)
+        self.q: dict[str, Array] = {
+            "tendon": self.tendon.q,
+            "paper": self.paper_shape.q,
+            "tdcr": self.tdcr_shape.q,
+        }
+        self.calibrated = False
+        self.samples_rejected = 0
+        self.samples_used = 0
+        self.imu_frames_dropped = 0
+
+    def update(self, frame: SensorFrame, collect_calibration: bool = False) -> None:
+        """Feed one sensor frame to every estimator.
+
+        Args:
+            frame: Samples since the previous frame.
+            collect_calibration: Accumulate accelerometer readings for the
+                straight-pose calibration (during the static window).
+        """
+        last = self._last_t
+        for s in frame.imu:
+            i = s.imu
+            dt = s.t - last[i] if last[i] == last[i] else self._dt0
+            if not dt > 0.0:
+                dt = self._dt0
+            ok = self.tdcr_filters[i].update(s.gyro, s.acc, dt)
+            self.paper_filters[i].update(s.gyro, s.acc, dt)
+            if not ok:
+                self.samples_rejected += 1
+                continue
+            last[i] = s.t
+            self.samples_used += 1
+            if collect_calibration:
+                self._acc_sum[i] += s.acc
+                self._acc_count[i] += 1
+        self.imu_frames_dropped += frame.dropped
+        self.tendon.update(frame.motor_angles)
+        if self.calibrated:
+            self._shapes()
+
+    def _shapes(self) -> None:
+        qp, qt = self._quats_paper, self._quats_tdcr
+        for i in range(self.n):
+            qp[i] = self.paper_filters[i]._q
+            qt[i] = self.tdcr_filters[i]._q
+        self.paper_shape.update(qp)
+        self.tdcr_shape.update(qt)
+
+    def calibrate(self) -> None:
+        """Calibrate the multi-IMU steps from the static window collected so far.
+
+        Raises:
+            TdcrError: If an IMU gave no valid sample in the window.
+        """
+        from hardware.errors import TdcrError
+
+        for i in range(self.n):
+            if self._acc_count[i] == 0:
+                raise TdcrError(f"IMU {i} gave no valid sample during the calibration window")
+        mean_acc = self._acc_sum / self._acc_count[:, None]
+        for i in range(self.n):
+            self._quats_paper[i] = self.paper_filters[i]._q
+            self._quats_tdcr[i] = self.tdcr_filters[i]._q
+        self.paper_shape.calibrate(self._quats_paper, mean_acc)
+        self.tdcr_shape.calibrate(self._quats_tdcr, mean_acc)
+        self.calibrated = True
+        self._shapes()

@@ -1,0 +1,329 @@
+"""Experiment files: loading, ``--set`` overrides, and strict validation.
+
+An experiment is a TOML file under ``config/experiments/`` (or any path). Every
+key is checked; unknown keys are errors that name the file (or ``--set``), the
+key, the value and what is allowed. Keys (SI units):
+
+```
+name = "track_circle"            # run name (default: the file stem)
+description = "..."
+duration = 40.0                  # [s] after calibration; default: the reference's
+seed = 0
+robot = "robot.toml"             # relative to config/ (or absolute)
+sim = "sim.toml"
+
+[controller]
+feedback = "paper"               # paper | tdcr | tendon (open loop) | fused
+rate_hz = 1000.0                 # control rate [Hz]
+calibration_s = 1.0              # straight static window for IMU calibration [s]
+settle_s = 0.0                   # extra hold after calibration [s]
+
+[ik]                             # see controller.ik
+position_weight = 1.0            # [1/m]
+attitude_weight = 0.0            # [1/rad]
+position_gain = 20.0             # closed-loop gain K [1/s]
+attitude_gain = 20.0             # [1/s]
+damping = 1e-4                   # lambda on |dq|^2
+cone_facets = 16
+q_rate_max = 3.0                 # [rad/s] per bending-vector entry
+
+[smoothing]
+enabled = true                   # ruckig on the motor commands (limits from robot.toml)
+
+[reference]                      # see trajectories.config (type = circle | spiral | ...)
+
+[payload]
+mass_kg = 0.0                    # [kg] at the tip
+
+[[pushes]]                       # zero or more
+disk = 10                        # disk index, base to tip
+force = [2.0, 0.0, 0.0]          # [N] in the base frame
+start = 5.0                      # [s] after calibration
+duration = 0.5                   # [s]
+
+[metrics]
+skip_s = 0.0                     # [s] of reference time excluded from tracking metrics
+```
+"""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from hardware.errors import ConfigError
+from hardware.schema import Table, load_toml
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
+EXPERIMENT_DIR = CONFIG_DIR / "experiments"
+FEEDBACKS = ("paper", "tdcr", "tendon", "fused")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Loop settings.
+
+    Attributes:
+        feedback: Estimator whose state closes the loop.
+        rate_hz: Control rate [Hz].
+        calibration_s: Straight static window for the IMU calibration [s].
+        settle_s: Hold after calibration before the reference starts [s].
+    """
+
+    feedback: str = "paper"
+    rate_hz: float = 1000.0
+    calibration_s: float = 1.0
+    settle_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class IkConfig:
+    """QP IK weights, gains and limits (see :mod:`controller.ik`).
+
+    Attributes:
+        position_weight: Tip-position task weight [1/m].
+        attitude_weight: Tip roll/pitch task weight [1/rad].
+        position_gain: Position feedback gain K [1/s].
+        attitude_gain: Attitude feedback gain [1/s].
+        damping: Regularisation lambda on |dq|^2 [-].
+        cone_facets: Facets of the polygonal bend cone [-].
+        q_rate_max: Rate limit of each bending-vector entry [rad/s].
+    """
+
+    position_weight: float = 1.0
+    attitude_weight: float = 0.0
+    position_gain: float = 20.0
+    attitude_gain: float = 20.0
+    damping: float = 1e-4
+    cone_facets: int = 16
+    q_rate_max: float = 3.0
+
+
+@dataclass(frozen=True)
+class Push:
+    """A force on one disk for a while.
+
+    Attributes:
+        disk: Disk index, base to tip [-].
+        force: Force in the base frame [N].
+        start: Start time after calibration [s].
+        duration: How long it lasts [s].
+    """
+
+    disk: int
+    force: tuple[float, float, float]
+    start: float
+    duration: float
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """A resolved, validated experiment.
+
+    Attributes:
+        name: Run name.
+        description: Free text.
+        source: File it came from.
+        raw: The resolved table (overrides applied), written to the run dir.
+        duration: Reference time to run after calibration [s], or None for the
+            reference's own duration.
+        seed: Random seed.
+        robot_file: Robot description file.
+        sim_file: Simulation config file.
+        controller: Loop settings.
+        ik: IK settings.
+        smoothing: Whether ruckig smooths the motor commands.
+        reference: The raw ``[reference]`` table (parsed by trajectories.config).
+        payload_kg: Tip payload [kg].
+        pushes: Scheduled pushes.
+        metrics_skip_s: Reference time excluded from tracking metrics [s].
+        extra: Other validated tables for specialised experiments.
+    """
+
+    name: str
+    description: str
+    source: str
+    raw: dict[str, Any]
+    duration: float | None
+    seed: int
+    robot_file: Path
+    sim_file: Path
+    controller: ControllerConfig
+    ik: IkConfig
+    smoothing: bool
+    reference: dict[str, Any]
+    payload_kg: float
+    pushes: tuple[Push, ...] = ()
+    metrics_skip_s: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def find_experiment(name_or_path: str) -> Path:
+    """Resolve an experiment name under config/experiments/ or a path.
+
+    Raises:
+        ConfigError: If neither exists, listing the known experiments.
+    """
+    p = Path(name_or_path)
+    if p.suffix == ".toml" and p.exists():
+        return p
+    cand = EXPERIMENT_DIR / f"{name_or_path}.toml"
+    if cand.exists():
+        return cand
+    known = sorted(x.stem for x in EXPERIMENT_DIR.glob("*.toml"))
+    raise ConfigError("<command line>", "EXPERIMENT", name_or_path,
+                      "a TOML path or one of: " + ", ".join(known))
+
+
+def parse_overrides(pairs: Sequence[str]) -> dict[str, Any]:
+    """Parse ``KEY=VALUE`` pairs; VALUE is a TOML value, else a plain string."""
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise ConfigError("--set", pair, pair, "KEY=VALUE with a dotted KEY")
+        key, text = pair.split("=", 1)
+        key = key.strip()
+        if not key or any(not part for part in key.split(".")):
+            raise ConfigError("--set", key, text, "a dotted key such as payload.mass_kg")
+        try:
+            value = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text
+        out[key] = value
+    return out
+
+
+def apply_overrides(raw: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """Return a copy of ``raw`` with dotted-key overrides applied."""
+    data = copy.deepcopy(raw)
+    for key, value in overrides.items():
+        parts = key.split(".")
+        node = data
+        for part in parts[:-1]:
+            nxt = node.setdefault(part, {})
+            if not isinstance(nxt, dict):
+                raise ConfigError("--set", key, value, f"'{part}' is a value, not a table")
+            node = nxt
+        node[parts[-1]] = value
+    return data
+
+
+def load_experiment(name_or_path: str, overrides: Sequence[str] = ()) -> Experiment:
+    """Load, override and validate an experiment.
+
+    Args:
+        name_or_path: Name under config/experiments/ or a TOML path.
+        overrides: ``KEY=VALUE`` strings, as given to ``--set``.
+
+    Returns:
+        The validated experiment.
+
+    Raises:
+        ConfigError: Naming the file (or ``--set``), key, value and allowed range.
+    """
+    path = find_experiment(name_or_path)
+    ov = parse_overrides(overrides)
+    raw = apply_overrides(load_toml(path), ov)
+    try:
+        return experiment_from_dict(raw, str(path), default_name=path.stem)
+    except ConfigError as exc:
+        if exc.key in ov or any(exc.key.startswith(k + ".") for k in ov):
+            raise ConfigError("--set", exc.key, exc.value, exc.allowed) from None
+        raise
+
+
+def _config_file(t: Table, key: str, default: str) -> Path:
+    name = t.string(key, default)
+    p = Path(name)
+    p = p if p.is_absolute() else CONFIG_DIR / p
+    if not p.exists():
+        raise t.error(key, name, f"an existing file (looked for {p})")
+    return p
+
+
+def experiment_from_dict(raw: dict[str, Any], source: str, default_name: str = "run") -> Experiment:
+    """Validate a raw experiment table (see the module docstring for the keys)."""
+    root = Table(raw, source)
+    name = root.string("name", default_name)
+    description = root.string("description", "")
+    dur = root.number("duration", lo=0.0, lo_open=True) if root.has("duration") else None
+    seed = root.integer("seed", 0, lo=0, hi=2**32 - 1)
+    robot_file = _config_file(root, "robot", "robot.toml")
+    sim_file = _config_file(root, "sim", "sim.toml")
+
+    c = root.sub("controller")
+    controller = ControllerConfig(
+        feedback=c.string("feedback", "paper", choices=FEEDBACKS),
+        rate_hz=c.number("rate_hz", 1000.0, lo=10.0, hi=10000.0),
+        calibration_s=c.number("calibration_s", 1.0, lo=0.1, hi=60.0),
+        settle_s=c.number("settle_s", 0.0, lo=0.0, hi=60.0),
+    )
+    c.finish()
+
+    k = root.sub("ik")
+    d = IkConfig()
+    ik = IkConfig(
+        position_weight=k.number("position_weight", d.position_weight, lo=0.0, hi=1e6),
+        attitude_weight=k.number("attitude_weight", d.attitude_weight, lo=0.0, hi=1e6),
+        position_gain=k.number("position_gain", d.position_gain, lo=0.0, hi=1e4),
+        attitude_gain=k.number("attitude_gain", d.attitude_gain, lo=0.0, hi=1e4),
+        damping=k.number("damping", d.damping, lo=0.0, hi=1e3),
+        cone_facets=k.integer("cone_facets", d.cone_facets, lo=4, hi=64),
+        q_rate_max=k.number("q_rate_max", d.q_rate_max, lo=0.0, hi=100.0, lo_open=True),
+    )
+    k.finish()
+
+    s = root.sub("smoothing")
+    smoothing = s.boolean("enabled", True)
+    s.finish()
+
+    reference = root.sub("reference", required=True).data
+
+    p = root.sub("payload")
+    payload = p.number("mass_kg", 0.0, lo=0.0, hi=5.0)
+    p.finish()
+
+    pushes = []
+    if root.has("pushes"):
+        for t in root.tables("pushes"):
+            pushes.append(
+                Push(
+                    disk=t.integer("disk", lo=0, hi=1000),
+                    force=t.vector("force", 3),  # type: ignore[arg-type]
+                    start=t.number("start", lo=0.0),
+                    duration=t.number("duration", lo=0.0, lo_open=True, hi=600.0),
+                )
+            )
+            t.finish()
+
+    m = root.sub("metrics")
+    skip = m.number("skip_s", 0.0, lo=0.0)
+    m.finish()
+
+    extra = {}
+    for key in ("stages", "cycles", "faults", "bench"):
+        if root.has(key):
+            extra[key] = root._get(key, None)
+    root.finish()
+    return Experiment(
+        name=name,
+        description=description,
+        source=source,
+        raw=raw,
+        duration=dur,
+        seed=seed,
+        robot_file=robot_file,
+        sim_file=sim_file,
+        controller=controller,
+        ik=ik,
+        smoothing=smoothing,
+        reference=dict(reference),
+        payload_kg=payload,
+        pushes=tuple(pushes),
+        metrics_skip_s=skip,
+        extra=extra,
+    )

@@ -1,0 +1,154 @@
+"""One experiment run, end to end: build, check, run, report.
+
+``tdcr run`` and the tests call :func:`run_experiment`. A run writes
+``runs/<UTC time>_<name>/`` with ``config.toml`` (the resolved experiment) and
+``report.json``; an interrupted or failed run still writes its report, marked
+``complete: false``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import shutil
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+from tqdm import tqdm
+
+from controller.experiments import Experiment
+from controller.loop import ControlLoop, LoopResult
+from controller.reachability import check_reachable
+from controller.report import build_report, summary_table, write_report
+from estimation.kinematics import Kinematics
+from hardware.description import RobotDescription, load_description
+from hardware.errors import ConfigError
+from hardware.interface import Robot
+from trajectories.base import Reference
+from trajectories.config import reference_from_table
+
+BACKENDS = ("sim", "virtual", "serial")
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How to run an experiment.
+
+    Attributes:
+        backend: ``sim`` (default), ``virtual`` or ``serial``.
+        duration: Override of the reference time to run [s].
+        out: Parent folder of the run dir.
+        json_path: Where to copy report.json, if anywhere.
+        port: Serial port (``serial`` backend).
+        baud: Baud rate (``serial`` backend).
+        progress: Show a progress bar.
+        quiet: Print no summary.
+    """
+
+    backend: str = "sim"
+    duration: float | None = None
+    out: Path = Path("runs")
+    json_path: Path | None = None
+    port: str | None = None
+    baud: int = 2_000_000
+    progress: bool = True
+    quiet: bool = False
+
+
+def make_run_dir(out: Path, name: str) -> Path:
+    """Create ``out/<UTC time>_<name>/`` (unique)."""
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+    d = out / f"{stamp}_{name}"
+    i = 1
+    while d.exists():
+        d = out / f"{stamp}_{name}_{i}"
+        i += 1
+    d.mkdir(parents=True)
+    return d
+
+
+def make_robot(exp: Experiment, desc: RobotDescription, opts: RunOptions) -> Robot:
+    """Build the robot backend of a run (not yet connected)."""
+    if opts.backend == "sim":
+        from hardware.sim.config import load_sim_config
+        from hardware.sim.plant import SimRobot
+
+        return SimRobot(desc, load_sim_config(exp.sim_file), seed=exp.seed)
+    raise ConfigError("--backend", "backend", opts.backend,
+                      "sim (virtual and serial arrive with the serial-link issue)")
+
+
+def build_reference(exp: Experiment, kin: Kinematics) -> Reference:
+    """The experiment's reference, starting from the straight pose's tip."""
+    from hardware.schema import Table
+
+    start = kin.tip([0.0] * kin.n_q)[0]
+    return reference_from_table(Table(exp.reference, exp.source, "reference"),
+                                start_position=start)
+
+
+def run_experiment(exp: Experiment, opts: RunOptions) -> tuple[dict[str, Any], Path]:
+    """Run one experiment and write its run dir.
+
+    Args:
+        exp: The validated experiment.
+        opts: Backend, duration and output options.
+
+    Returns:
+        (report, run_dir).
+
+    Raises:
+        TdcrError: Before anything moves, for a bad config or an unreachable
+            reference; afterwards errors end the run and are reported in it.
+    """
+    desc = load_description(exp.robot_file)
+    kin = Kinematics(desc)
+    reference = build_reference(exp, kin)
+    duration = opts.duration if opts.duration is not None else (
+        exp.duration if exp.duration is not None else reference.duration)
+    check_reachable(reference, kin, desc, until=duration)
+    run_dir = make_run_dir(opts.out, exp.name)
+    (run_dir / "config.toml").write_text(tomli_w.dumps(_tomlable(exp.raw)))
+    robot = make_robot(exp, desc, opts)
+    bar: Any = None
+    try:
+        robot.connect()
+        loop = ControlLoop(exp, robot, kin, reference)
+        if opts.progress and sys.stderr.isatty():
+            bar = tqdm(total=100, desc=exp.name, unit="%", file=sys.stderr, leave=False)
+        res: LoopResult = loop.run(duration, progress=_progress_cb(bar))
+    finally:
+        robot.close()
+        if bar is not None:
+            bar.close()
+    report = build_report(exp, opts.backend, run_dir, res)
+    write_report(report, run_dir / "report.json")
+    if opts.json_path is not None:
+        opts.json_path.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(run_dir / "report.json", opts.json_path)
+    if not opts.quiet:
+        print(summary_table(report))
+        print(f"\nrun dir: {run_dir}")
+    return report, run_dir
+
+
+def _progress_cb(bar: Any) -> Any:
+    if bar is None:
+        return None
+
+    def cb(k: int, n: int) -> None:
+        pct = int(100 * k / max(n, 1))
+        if pct > bar.n:
+            bar.update(pct - bar.n)
+
+    return cb
+
+
+def _tomlable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _tomlable(v) for k, v in x.items() if v is not None}
+    if isinstance(x, (list, tuple)):
+        return [_tomlable(v) for v in x]
+    return x
