@@ -19,13 +19,15 @@ calibration_s = 1.0              # straight static window for IMU calibration [s
 settle_s = 0.0                   # extra hold after calibration [s]
 
 [ik]                             # see controller.ik
-position_weight = 1.0            # [1/m]
-attitude_weight = 0.0            # [1/rad]
-position_gain = 20.0             # closed-loop gain K [1/s]
-attitude_gain = 20.0             # [1/s]
+position_weight = 1000.0         # [1/m]
+attitude_weight = 0.0            # [1/rad]; attitude references use 100 when 0
+position_gain = 50.0             # closed-loop gain K [1/s]
+attitude_gain = 50.0             # [1/s]
+posture_weight = 0.1             # [1/rad] pull toward the straight pose (redundancy)
+posture_gain = 1.0               # [1/s]
 damping = 1e-4                   # lambda on |dq|^2
 cone_facets = 16
-q_rate_max = 3.0                 # [rad/s] per bending-vector entry
+q_rate_max = 2.0                 # [rad/s] per bending-vector entry
 
 [smoothing]
 enabled = true                   # ruckig on the motor commands (limits from robot.toml)
@@ -89,18 +91,22 @@ class IkConfig:
         attitude_weight: Tip roll/pitch task weight [1/rad].
         position_gain: Position feedback gain K [1/s].
         attitude_gain: Attitude feedback gain [1/s].
+        posture_weight: Weight of the pull toward the straight pose [1/rad].
+        posture_gain: Gain of that pull [1/s].
         damping: Regularisation lambda on |dq|^2 [-].
         cone_facets: Facets of the polygonal bend cone [-].
         q_rate_max: Rate limit of each bending-vector entry [rad/s].
     """
 
-    position_weight: float = 1.0
+    position_weight: float = 1000.0
     attitude_weight: float = 0.0
-    position_gain: float = 20.0
-    attitude_gain: float = 20.0
+    position_gain: float = 50.0
+    attitude_gain: float = 50.0
+    posture_weight: float = 0.1
+    posture_gain: float = 1.0
     damping: float = 1e-4
     cone_facets: int = 16
-    q_rate_max: float = 3.0
+    q_rate_max: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -271,6 +277,8 @@ def experiment_from_dict(raw: dict[str, Any], source: str, default_name: str = "
         attitude_weight=k.number("attitude_weight", d.attitude_weight, lo=0.0, hi=1e6),
         position_gain=k.number("position_gain", d.position_gain, lo=0.0, hi=1e4),
         attitude_gain=k.number("attitude_gain", d.attitude_gain, lo=0.0, hi=1e4),
+        posture_weight=k.number("posture_weight", d.posture_weight, lo=0.0, hi=1e6),
+        posture_gain=k.number("posture_gain", d.posture_gain, lo=0.0, hi=1e4),
         damping=k.number("damping", d.damping, lo=0.0, hi=1e3),
         cone_facets=k.integer("cone_facets", d.cone_facets, lo=4, hi=64),
         q_rate_max=k.number("q_rate_max", d.q_rate_max, lo=0.0, hi=100.0, lo_open=True),

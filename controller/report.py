@@ -129,7 +129,8 @@ def summary_table(report: dict[str, Any]) -> str:
     lines += [
         "",
         f"tick [us] median {_f(tm['tick_us_median'])}  p99 {_f(tm['tick_us_p99'])}  max "
-        f"{_f(tm['tick_us_max'])}  overruns {tm['overruns']}  real-time x{_f(tm['real_time_factor'])}",
+        f"{_f(tm['tick_us_max'])}  overruns {tm['overruns']}  "
+        f"real-time x{_f(tm['real_time_factor'])}",
         "health " + "  ".join(f"{k} {v}" for k, v in h.items()),
     ]
     return "\n".join(lines)
