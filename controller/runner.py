@@ -18,9 +18,11 @@ from typing import Any
 import tomli_w
 from tqdm import tqdm
 
+from controller.evaluation import Segment
 from controller.experiments import Experiment
 from controller.loop import ControlLoop, LoopResult
 from controller.reachability import check_reachable
+from controller.recording import SensorRecorder
 from controller.report import build_report, summary_table, write_report
 from estimation.kinematics import Kinematics
 from hardware.description import RobotDescription, load_description
@@ -89,6 +91,37 @@ def build_reference(exp: Experiment, kin: Kinematics) -> Reference:
                                 start_position=start)
 
 
+def build_segments(exp: Experiment) -> list[Segment]:
+    """Stages (``[[stages]]``) or cycles (``[cycles]``) scored separately.
+
+    A stage table has ``name``, ``start`` and ``end`` [s of reference time] and
+    ``payload_kg`` (applied at its start on the sim; < 0 keeps the payload).
+    ``[cycles]`` has ``count`` and ``period`` [s].
+    """
+    from hardware.schema import Table
+
+    segs: list[Segment] = []
+    if "stages" in exp.extra:
+        root = Table({"stages": exp.extra["stages"]}, exp.source)
+        for t in root.tables("stages"):
+            segs.append(Segment(
+                name=t.string("name"),
+                start=t.number("start", lo=0.0),
+                end=t.number("end", lo=0.0),
+                payload_kg=t.number("payload_kg", -1.0, lo=-1.0, hi=5.0),
+            ))
+            t.finish()
+    if "cycles" in exp.extra:
+        c = Table(exp.extra["cycles"], exp.source, "cycles")
+        count = c.integer("count", lo=1, hi=100000)
+        period = c.number("period", lo=0.0, lo_open=True)
+        offset = c.number("offset", 0.0, lo=0.0)
+        c.finish()
+        segs += [Segment(f"cycle {i + 1}", offset + i * period, offset + (i + 1) * period)
+                 for i in range(count)]
+    return segs
+
+
 def run_experiment(exp: Experiment, opts: RunOptions) -> tuple[dict[str, Any], Path]:
     """Run one experiment and write its run dir.
 
@@ -112,14 +145,17 @@ def run_experiment(exp: Experiment, opts: RunOptions) -> tuple[dict[str, Any], P
     run_dir = make_run_dir(opts.out, exp.name)
     (run_dir / "config.toml").write_text(tomli_w.dumps(_tomlable(exp.raw)))
     robot = make_robot(exp, desc, opts)
+    recorder = SensorRecorder(run_dir, desc.n_imus, desc.n_motors,
+                              meta={"rate_hz": exp.controller.rate_hz, "backend": opts.backend})
     bar: Any = None
     try:
         robot.connect()
-        loop = ControlLoop(exp, robot, kin, reference)
+        loop = ControlLoop(exp, robot, kin, reference, build_segments(exp), recorder=recorder)
         if opts.progress and sys.stderr.isatty():
             bar = tqdm(total=100, desc=exp.name, unit="%", file=sys.stderr, leave=False)
         res: LoopResult = loop.run(duration, progress=_progress_cb(bar))
     finally:
+        recorder.close()
         robot.close()
         if bar is not None:
             bar.close()
