@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import tomli_w
 from tqdm import tqdm
 
@@ -86,7 +87,7 @@ def build_reference(exp: Experiment, kin: Kinematics) -> Reference:
     """The experiment's reference, starting from the straight pose's tip."""
     from hardware.schema import Table
 
-    start = kin.tip([0.0] * kin.n_q)[0]
+    start = kin.tip(np.zeros(kin.n_q))[0].tolist()
     return reference_from_table(Table(exp.reference, exp.source, "reference"),
                                 start_position=start)
 
@@ -141,7 +142,7 @@ def run_experiment(exp: Experiment, opts: RunOptions) -> tuple[dict[str, Any], P
     reference = build_reference(exp, kin)
     duration = opts.duration if opts.duration is not None else (
         exp.duration if exp.duration is not None else reference.duration)
-    check_reachable(reference, kin, desc, until=duration)
+    check_reachable(reference, kin, desc)
     run_dir = make_run_dir(opts.out, exp.name)
     (run_dir / "config.toml").write_text(tomli_w.dumps(_tomlable(exp.raw)))
     robot = make_robot(exp, desc, opts)
