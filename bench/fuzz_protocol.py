@@ -258,10 +258,12 @@ def run_fuzz(
     Args:
         frames: Number of mutated frames.
         seed: Random seed.
-        batch: Mutated frames per checked batch.
+        batch: Mutated frames per checked batch, at most 32,767 (seq must not repeat).
         hang_s: A ``feed`` call slower than this counts as a hang [s].
         raise_errors: Re-raise the first exception from ``feed`` (for tests).
     """
+    if not 1 <= batch < P.SEQ_MODULO // 2:
+        raise ValueError(f"batch = {batch}; allowed 1..{P.SEQ_MODULO // 2 - 1}")
     rng = random.Random(seed)
     dec = P.StreamDecoder(N_IMUS, N_MOTORS)
     res = FuzzResult()
@@ -270,6 +272,7 @@ def run_fuzz(
     done = 0
     while done < frames:
         k = min(batch, frames - done)
+        seq0 = seq
         parts: list[bytes] = []
         # expected[j] = (Received | None, mandatory, mutated slot with content)
         expected: list[tuple[P.Received | None, bool, bool]] = []
@@ -309,19 +312,18 @@ def run_fuzz(
             res.slowest_feed_s = max(res.slowest_feed_s, dt)
             if dt > hang_s:
                 res.hangs += 1
-        # Match decoded frames, in order, against what was sent.
+        # Match decoded frames, in order, against what was sent (seq is unique in a batch).
+        where = {(seq0 + j) % P.SEQ_MODULO: j for j in range(len(expected))}
         p = 0
         got = [False] * len(expected)
         for d in decoded:
-            for q in range(p, min(p + 4, len(expected))):
-                e = expected[q][0]
-                if e is not None and same(e, d):
-                    break
-            else:
+            j = where.get(d.seq, -1)
+            e = expected[j][0] if j >= p else None
+            if e is None or not same(e, d):
                 res.accepted_corrupted += 1
                 continue
-            got[q] = True
-            p = q + 1
+            got[j] = True
+            p = j + 1
         for j, (_, mandatory, content) in enumerate(expected):
             if mandatory:
                 res.intact += 1

@@ -583,3 +583,21 @@ def test_fuzz_catches_a_decoder_without_range_checks(monkeypatch: pytest.MonkeyP
     monkeypatch.setattr(P, "_check_command", lambda f, n_imus, n_motors: None)
     r = fuzz.run_fuzz(2_000, seed=3)
     assert r.accepted_corrupted > 0
+
+
+def test_fuzz_catches_framing_without_the_leading_delimiter(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    encode, mutate = P.encode, fuzz.mutate
+
+    def trailing_only(f: P.Frame, seq: int) -> bytes:
+        return encode(f, seq)[1:]
+
+    def mutate_trailing_only(rng: object, kind: str, wire: bytes, seq: int) -> tuple[bytes, bool]:
+        w, ok = mutate(rng, kind, b"\x00" + wire, seq)
+        return (w[1:] if w[:1] == b"\x00" else w), ok
+
+    monkeypatch.setattr(P, "encode", trailing_only)
+    monkeypatch.setattr(fuzz, "mutate", mutate_trailing_only)
+    r = fuzz.run_fuzz(2_000, seed=3)
+    assert r.resync_failures > 0 and r.accepted_corrupted == 0
