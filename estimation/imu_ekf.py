@@ -8,11 +8,17 @@ Both are pure (no I/O, no clock) and share one interface:
 
 Quaternions are (w, x, y, z), Hamilton, body to world, with world z up (an
 accelerometer at rest reads (0, 0, +g) when upright). A filter starts from the
-first valid accelerometer sample (static initialisation: the zero-heading
-orientation whose vertical matches the reading; that sample only initialises)
-or from an explicit initial quaternion. Each streaming step is one compiled
-CasADi call (:class:`~estimation.compiled.FastFunction`) on preallocated
-buffers, plus a few scalar Python operations.
+first valid accelerometer sample (static initialisation: the smallest
+rotation that makes the reading vertical, no rotation about the vertical; that
+sample only initialises) or from an explicit initial quaternion.
+
+Each streaming step is one compiled CasADi call
+(:class:`~estimation.compiled.FastFunction`) on preallocated buffers, plus a
+few scalar Python operations; input checks run inside the compiled call. The
+step is generated as C and compiled once per parameter set (:func:`native`,
+cached in ``$TDCR_CACHE_DIR`` or ``~/.cache/tdcr/casadi``: the only file I/O,
+at construction); without a C compiler CasADi's SX virtual machine runs it,
+about three times slower.
 """
 
 from __future__ import annotations
@@ -442,6 +448,10 @@ class PaperEkf(_StreamingFilter):
 class TdcrFilterParams:
     """Tuning of :class:`TdcrFilter` (defaults are the benchmarked ones).
 
+    tau_acc, lp_order and bias_sigma_motion were chosen by a coarse sweep on
+    the six BROAD trials of ``tdcr imu-bench`` (so that figure is in-sample);
+    the other values are VQF's published defaults.
+
     Attributes:
         tau_acc: Time scale of the gravity low-pass in the quasi-inertial
             frame [s]; its cut-off is sqrt(2) / tau [rad/s]. Longer rejects
@@ -523,7 +533,8 @@ class TdcrFilter(_StreamingFilter):
     Butterworth leaves a residual of wc^3 |p| / w for a translation of
     amplitude |p| at frequency w > wc, against wc^2 |p| for the 2nd-order
     filter of the same cut-off wc (the approach of VQF, Laidig and Seel
-    2023): hand-held and robot motions are well above wc = 0.4 rad/s.
+    2023): hand-held and robot motions are well above the default
+    wc = 0.57 rad/s (0.09 Hz).
 
     The gyro bias (3 states) has its own Kalman filter. During motion, the
     tilt correction rate c satisfies c + LP(R b_hat) = LP(R) b (R the

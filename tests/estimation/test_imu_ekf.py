@@ -9,6 +9,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from estimation import imu_ekf
 from estimation import quaternion as quat
 from estimation.imu_ekf import PAPER_GRAVITY, PaperEkf, TdcrFilter, TdcrFilterParams
 from hardware.errors import ConfigError, DataError
@@ -316,3 +317,20 @@ def test_tdcr_rest_detection() -> None:
     assert not r[t < 1.0].any()  # needs rest_time (1.5 s) of steadiness
     assert r[(t > 2.5) & (t < 3.9)].all()
     assert not r[t > 5.5].any()
+
+
+@pytest.mark.parametrize("make", [TdcrFilter, PaperEkf], ids=["tdcr", "paper"])
+def test_native_code_matches_casadi_vm(make: type) -> None:
+    """The generated C (when a compiler exists) computes what the SX function does."""
+    f = make()
+    sx = f._build(math.inf, math.inf)
+    fun, is_native = imu_ekf.native(sx)
+    if not is_native:
+        pytest.skip("no C compiler (or TDCR_NO_NATIVE=1): the filters use CasADi's SX VM")
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        x = rng.normal(size=sx.nnz_in(0))
+        x[0:4] /= np.linalg.norm(x[0:4])
+        u = np.r_[rng.normal(size=3), rng.normal(size=3) + [0, 0, G], DT]
+        for a, b in zip(fun(x, u), sx(x, u), strict=True):
+            np.testing.assert_allclose(np.array(a), np.array(b), rtol=1e-12, atol=1e-12)
