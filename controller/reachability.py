@@ -635,13 +635,13 @@ class ReachabilityChecker:
         for i, (th, tm) in enumerate(zip(theta, self.max_bend, strict=True)):
             if th >= tm - tight:
                 out.append((f"section {i + 1} bend cone",
-                            f"section {i + 1} (sections[{i}]) bend cone, max_bend "
-                            f"{math.degrees(tm):.1f} deg"))
+                            f"section {i + 1} bend cone (sections[{i}], max_bend "
+                            f"{math.degrees(tm):.1f} deg)"))
         for j, a in enumerate(alpha):
             if abs(a) >= self.stroke - tight:
                 out.append((f"motor {j + 1} stroke",
-                            f"motor {j + 1} (motors[{j}], section "
-                            f"{self._motor_section[j] + 1}) stroke, +-{self.stroke:.2f} rad"))
+                            f"motor {j + 1} stroke (motors[{j}], section "
+                            f"{self._motor_section[j] + 1}, +-{self.stroke:.2f} rad)"))
         return out
 
     def _explain(self, t: float, smp: ReferenceSample, task: _Task, sol: _Sol) -> Violation:
@@ -675,12 +675,12 @@ class ReachabilityChecker:
     def _limit_violation(self, t: float, smp: ReferenceSample, theta: Array,
                          alpha: Array) -> Violation:
         over = [(th - tm, f"section {i + 1} bend cone",
-                 f"section {i + 1} (sections[{i}]) bend cone: theta {math.degrees(th):.1f} deg "
+                 f"section {i + 1} bend cone (sections[{i}]): theta {math.degrees(th):.1f} deg "
                  f"> max_bend {math.degrees(tm):.1f} deg")
                 for i, (th, tm) in enumerate(zip(theta, self.max_bend, strict=True))]
         over += [(abs(a) - self.stroke, f"motor {j + 1} stroke",
-                  f"motor {j + 1} (motors[{j}], section {self._motor_section[j] + 1}) "
-                  f"stroke: |alpha| {abs(a):.2f} rad > {self.stroke:.2f} rad")
+                  f"motor {j + 1} stroke (motors[{j}], section {self._motor_section[j] + 1}): "
+                  f"|alpha| {abs(a):.2f} rad > {self.stroke:.2f} rad")
                  for j, a in enumerate(alpha)]
         worst = max(over, key=lambda o: o[0])
         return self._violation_msg(t, smp, worst[1], f"breaks the {worst[2]}")
@@ -697,8 +697,8 @@ class ReachabilityChecker:
             f"{abs(float(rates[j])):.2f} rad/s")
         v = self._violation_msg(
             t, smp, f"motor {j + 1} rate",
-            f"too fast{speed}: breaks the motor {j + 1} (motors[{j}], section "
-            f"{self._motor_section[j] + 1}) rate limit: needs {need}, max_velocity "
+            f"too fast{speed}: breaks the motor {j + 1} rate limit (motors[{j}], section "
+            f"{self._motor_section[j] + 1}): needs {need}, max_velocity "
             f"{self.max_rate:.2f} rad/s")
         return v
 

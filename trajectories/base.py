@@ -28,6 +28,10 @@ from hardware.errors import TdcrError
 
 Array = NDArray[np.float64]
 Vec3 = tuple[float, float, float]
+#: A vector given as a sequence of floats or an array.
+VecLike = Sequence[float] | NDArray[np.float64]
+#: A list of points, (k, d): a sequence of sequences or an array.
+PointsLike = Sequence[Sequence[float]] | NDArray[np.float64]
 
 #: The three kinds of reference.
 Kind = Literal["position", "attitude", "configuration"]
@@ -98,7 +102,7 @@ def min_jerk(x: float) -> tuple[float, float]:
     return x2 * x * (10.0 + x * (-15.0 + 6.0 * x)), 30.0 * x2 * (1.0 + x * (-2.0 + x))
 
 
-def unit(v: Sequence[float], name: str = "vector") -> Vec3:
+def unit(v: VecLike, name: str = "vector") -> Vec3:
     """Normalise a 3-vector.
 
     Raises:
@@ -127,7 +131,7 @@ class Plane(NamedTuple):
     e2: Vec3
 
     @staticmethod
-    def make(centre: Sequence[float], normal: Sequence[float] = (0.0, 0.0, 1.0),
+    def make(centre: VecLike, normal: VecLike = (0.0, 0.0, 1.0),
              start_angle: float = 0.0) -> Plane:
         """Build the plane and its basis.
 
@@ -170,9 +174,9 @@ class Quintic:
         duration: Time to go from start to end [s] (> 0).
     """
 
-    def __init__(self, p0: Sequence[float] | Array, v0: Sequence[float] | Array,
-                 a0: Sequence[float] | Array, p1: Sequence[float] | Array,
-                 v1: Sequence[float] | Array, a1: Sequence[float] | Array,
+    def __init__(self, p0: VecLike, v0: VecLike,
+                 a0: VecLike, p1: VecLike,
+                 v1: VecLike, a1: VecLike,
                  duration: float) -> None:
         if not duration > 0.0:
             raise TrajectoryError(f"quintic duration = {duration!r} must be > 0 [s]")
@@ -252,7 +256,7 @@ class Approach:
 
     kind: Kind = "position"
 
-    def __init__(self, inner: Reference, start: Sequence[float] | None,
+    def __init__(self, inner: Reference, start: VecLike | None,
                  approach_time: float, stop_time: float = 0.0) -> None:
         if inner.kind != "position":
             raise TrajectoryError(f"an approach needs a position reference, not {inner.kind!r}")
@@ -279,9 +283,13 @@ class Approach:
             self.stop_time = float(stop_time)
         self.duration = self.approach_time + inner.duration + self.stop_time
         self._t_inner_end = self.approach_time + inner.duration
+        self._end = (pe if self._out is None
+                     else np.array(self._out.at(self._out.duration)[0]))
 
     def sample(self, t: float) -> ReferenceSample:
         """The reference at ``t`` [s]."""
+        if t > self.duration:
+            return ReferenceSample(t, self._end.copy(), np.zeros(3), None, None)
         if self._in is not None and t < self.approach_time:
             p, v = self._in.at(t)
             return ReferenceSample(t, np.array(p), np.array(v), None, None)
@@ -292,7 +300,7 @@ class Approach:
         return ReferenceSample(t, np.array(p), np.array(v), None, None)
 
 
-def with_approach(inner: Reference, start: Sequence[float] | None, approach_time: float,
+def with_approach(inner: Reference, start: VecLike | None, approach_time: float,
                   stop_time: float = 0.0) -> Reference:
     """Frame a position reference with a smooth approach from ``start`` and a smooth stop.
 

@@ -13,7 +13,6 @@ Curves start on the curve, at full speed; frame them with
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 
 import numpy as np
 
@@ -22,6 +21,7 @@ from trajectories.base import (
     Plane,
     ReferenceSample,
     TrajectoryError,
+    VecLike,
     check_positive,
     check_repeats,
 )
@@ -32,7 +32,7 @@ class _PlaneCurve:
 
     kind: Kind = "position"
 
-    def __init__(self, centre: Sequence[float], normal: Sequence[float], period: float,
+    def __init__(self, centre: VecLike, normal: VecLike, period: float,
                  repeats: int, start_angle: float) -> None:
         self.plane = Plane.make(centre, normal, start_angle)
         self.period = check_positive("period", period)
@@ -81,7 +81,7 @@ class Circle(_PlaneCurve):
         start_angle: Angle of the first point about the normal [rad].
     """
 
-    def __init__(self, centre: Sequence[float], normal: Sequence[float], size: float,
+    def __init__(self, centre: VecLike, normal: VecLike, size: float,
                  period: float, repeats: int = 1, start_angle: float = 0.0) -> None:
         self.radius = 0.5 * check_positive("size", size)
         super().__init__(centre, normal, period, repeats, start_angle)
@@ -113,7 +113,7 @@ class Spiral(_PlaneCurve):
         start_angle: Angle of the first point about the normal [rad].
     """
 
-    def __init__(self, centre: Sequence[float], normal: Sequence[float], size: float,
+    def __init__(self, centre: VecLike, normal: VecLike, size: float,
                  period: float, turns: float = 3.0, inner_size: float = 0.0,
                  rise: float = 0.0, repeats: int = 1, start_angle: float = 0.0) -> None:
         self.r1 = 0.5 * check_positive("size", size)
@@ -161,7 +161,7 @@ class FigureEight(_PlaneCurve):
         start_angle: Direction of the long axis about the normal [rad].
     """
 
-    def __init__(self, centre: Sequence[float], normal: Sequence[float], size: float,
+    def __init__(self, centre: VecLike, normal: VecLike, size: float,
                  period: float, aspect: float = 0.5, repeats: int = 1,
                  start_angle: float = 0.0) -> None:
         self.half_width = 0.5 * check_positive("size", size)

@@ -9,7 +9,6 @@ outer end; position and velocity are continuous everywhere.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 
 import numpy as np
 
@@ -18,6 +17,7 @@ from trajectories.base import (
     Plane,
     ReferenceSample,
     TrajectoryError,
+    VecLike,
     check_positive,
     check_repeats,
     min_jerk,
@@ -39,7 +39,7 @@ class Spark:
 
     kind: Kind = "position"
 
-    def __init__(self, centre: Sequence[float], normal: Sequence[float], size: float,
+    def __init__(self, centre: VecLike, normal: VecLike, size: float,
                  period: float, strokes: int = 6, repeats: int = 1,
                  start_angle: float = 0.0) -> None:
         if isinstance(strokes, bool) or int(strokes) != strokes or strokes < 1:

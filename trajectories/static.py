@@ -12,15 +12,16 @@ from __future__ import annotations
 
 import bisect
 import math
-from collections.abc import Sequence
 
 import numpy as np
 
 from trajectories.base import (
     Array,
     Kind,
+    PointsLike,
     ReferenceSample,
     TrajectoryError,
+    VecLike,
     check_positive,
     check_repeats,
     min_jerk,
@@ -46,9 +47,9 @@ class StaticPoses:
         repeats: Passes through the poses [-].
     """
 
-    def __init__(self, poses: Sequence[Sequence[float]], kind: Kind = "configuration",
+    def __init__(self, poses: PointsLike, kind: Kind = "configuration",
                  hold_time: float = 5.0, move_time: float = 3.0,
-                 start: Sequence[float] | None = None, repeats: int = 1) -> None:
+                 start: VecLike | None = None, repeats: int = 1) -> None:
         arr = np.asarray(poses, float)
         if arr.ndim != 2 or len(arr) == 0 or not np.all(np.isfinite(arr)):
             raise TrajectoryError(f"poses must be a non-empty (k, d) list of finite numbers, "
@@ -106,13 +107,14 @@ class StaticPoses:
         return ReferenceSample(t, None, None, None, None, v, r)
 
 
-def hold_pose(pose: Sequence[float], duration: float, kind: Kind = "configuration",
-              start: Sequence[float] | None = None, move_time: float = 3.0) -> StaticPoses:
+def hold_pose(pose: VecLike, duration: float, kind: Kind = "configuration",
+              start: VecLike | None = None, move_time: float = 3.0) -> StaticPoses:
     """Hold one pose for ``duration`` [s] (after a move from ``start`` if given)."""
-    return StaticPoses([pose], kind, hold_time=duration, move_time=move_time, start=start)
+    return StaticPoses(np.atleast_2d(np.asarray(pose, float)), kind, hold_time=duration,
+                       move_time=move_time, start=start)
 
 
-def planar_shapes(bends: Sequence[Sequence[float]], direction: float = math.pi / 2) -> Array:
+def planar_shapes(bends: PointsLike, direction: float = math.pi / 2) -> Array:
     """Configurations whose sections all bend in one plane through the backbone.
 
     Args:

@@ -17,12 +17,18 @@ evaluates the stored coefficients with plain floats.
 from __future__ import annotations
 
 import bisect
-from collections.abc import Sequence
 
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from trajectories.base import Kind, ReferenceSample, TrajectoryError, check_positive, check_repeats
+from trajectories.base import (
+    Kind,
+    PointsLike,
+    ReferenceSample,
+    TrajectoryError,
+    check_positive,
+    check_repeats,
+)
 
 
 class Waypoints:
@@ -41,7 +47,7 @@ class Waypoints:
 
     kind: Kind = "position"
 
-    def __init__(self, points: Sequence[Sequence[float]], period: float, closed: bool = True,
+    def __init__(self, points: PointsLike, period: float, closed: bool = True,
                  repeats: int = 1) -> None:
         pts = np.asarray(points, float)
         if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
