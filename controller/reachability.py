@@ -228,6 +228,7 @@ class ReachabilityChecker:
         mtm = self.m.T @ self.m
         self._w_inv = np.linalg.inv(mtm + 1e-12 * np.eye(kin.n_q))
         self._fk = FastFunction(self._build_eval())
+        self._qrate = FastFunction(self._build_rate())
         self._cloud_q, self._tree_p, self._tree_rp = self._build_cloud(seeds)
 
     # --- construction -------------------------------------------------------------
@@ -248,6 +249,24 @@ class ReachabilityChecker:
         theta = ca.vertcat(*[ca.sqrt(q[2 * i] ** 2 + q[2 * i + 1] ** 2) for i in range(n)])
         return ca.Function("reach_eval", [q, pd, rpd], [err, jac, theta],
                            ["q", "pd", "rpd"], ["err", "J", "theta"])
+
+    def _build_rate(self) -> ca.Function:
+        """(J (5 x 2n), v (5,), mask (5,)) -> q_dot of least |M q_dot| with J q_dot = v.
+
+        Masked-out rows (mask 0) are no task. A rate along a singular direction
+        (z at the straight pose) is dropped by the tiny regularisation: the path
+        there is reached to second order, by bending.
+        """
+        n_q = self.kin.n_q
+        jac = ca.SX.sym("J", 5, n_q)
+        v = ca.SX.sym("v", 5)
+        mask = ca.SX.sym("mask", 5)
+        jm = ca.diag(mask) @ jac
+        wj = ca.DM(self._w_inv) @ jm.T
+        a = jm @ wj
+        a = a + (1e-9 * ca.trace(a) + 1e-30) * ca.SX.eye(5)
+        qd = wj @ ca.solve(a, mask * v)
+        return ca.Function("reach_rate", [jac, v, mask], [qd], ["J", "v", "mask"], ["q_dot"])
 
     def _build_cloud(self, count: int) -> tuple[Array, cKDTree, cKDTree]:
         rng = np.random.default_rng(12345)
@@ -444,16 +463,19 @@ class ReachabilityChecker:
 
     def _q_rate(self, sol: _Sol, task: _Task, smp: ReferenceSample) -> Array:
         """The q_dot [rad/s] of least motor-space 2-norm |M q_dot| that gives the task rate."""
-        jac, v = self._task_rows(sol, task, smp)
-        if jac.shape[0] == 0:
-            return np.zeros(self.kin.n_q)
-        wj = self._w_inv @ jac.T
-        a = jac @ wj
-        # A rate along a singular direction (z at the straight pose) is dropped:
-        # the path there is reached to second order, by bending.
-        a[np.diag_indices(len(a))] += 1e-9 * float(np.trace(a)) + 1e-300
-        out: Array = wj @ np.linalg.solve(a, v)
-        return out
+        f = self._qrate
+        f.args[0][:] = sol.jac.ravel(order="F")
+        v, mask = f.args[1], f.args[2]
+        mask[:] = 0.0
+        v[:] = 0.0
+        if task.pos is not None and smp.velocity is not None:
+            v[:3] = smp.velocity
+            mask[:3] = 1.0
+        if task.rp is not None and smp.roll_pitch_rate is not None:
+            v[3:] = smp.roll_pitch_rate
+            mask[3:] = 1.0
+        f()
+        return f.res[0].copy()
 
     def _exact_rate(self, sol: _Sol, task: _Task, smp: ReferenceSample,
                     qd: Array) -> tuple[float, Array]:
