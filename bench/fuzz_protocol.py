@@ -7,7 +7,8 @@ chunks, as a serial port delivers it, and fed to one ``StreamDecoder``.
 Reported:
 
 - crashes: exceptions raised by ``feed``;
-- hangs: ``feed`` calls slower than ``--hang-ms`` (and a SIGALRM guard on the run);
+- hangs: ``feed`` calls using more than ``--hang-ms`` of CPU time (and a SIGALRM
+  guard on the whole run);
 - accepted corrupted: decoded frames that differ from every frame sent there;
 - resync failures: intact frames (each follows a mutated one) that did not decode;
 - silent losses: mutated frames lost without any rejection being counted.
@@ -240,6 +241,7 @@ class FuzzResult:
     silent_losses: int = 0
     benign: int = 0
     slowest_feed_s: float = 0.0
+    slowest_feed_cpu_s: float = 0.0
     elapsed_s: float = 0.0
     kinds: Counter[str] = field(default_factory=Counter)
     stats: P.DecoderStats | None = None
@@ -259,7 +261,7 @@ def run_fuzz(
         frames: Number of mutated frames.
         seed: Random seed.
         batch: Mutated frames per checked batch, at most 32,767 (seq must not repeat).
-        hang_s: A ``feed`` call slower than this counts as a hang [s].
+        hang_s: A ``feed`` call using more CPU time than this counts as a hang [s].
         raise_errors: Re-raise the first exception from ``feed`` (for tests).
     """
     if not 1 <= batch < P.SEQ_MODULO // 2:
@@ -300,7 +302,7 @@ def run_fuzz(
             n = rng.choice((1, 2, 7, 16, 64, 256, 1024))
             chunk = stream[i : i + rng.randint(1, n)]
             i += len(chunk)
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.thread_time()
             try:
                 decoded.extend(dec.feed(chunk))
             except Exception:
@@ -308,9 +310,12 @@ def run_fuzz(
                     raise
                 res.crashes += 1
                 res.first_crash = res.first_crash or traceback.format_exc()
-            dt = time.perf_counter() - t1
-            res.slowest_feed_s = max(res.slowest_feed_s, dt)
-            if dt > hang_s:
+            # A hang is judged on this thread's CPU time, which a busy machine's
+            # preemption does not inflate; wall time is reported beside it.
+            dc = time.thread_time() - c1
+            res.slowest_feed_s = max(res.slowest_feed_s, time.perf_counter() - t1)
+            res.slowest_feed_cpu_s = max(res.slowest_feed_cpu_s, dc)
+            if dc > hang_s:
                 res.hangs += 1
         # Match decoded frames, in order, against what was sent (seq is unique in a batch).
         where = {(seq0 + j) % P.SEQ_MODULO: j for j in range(len(expected))}
@@ -341,6 +346,29 @@ def run_fuzz(
     return res
 
 
+def decode_cost(seconds: int = 5, chunk: int = 4096, seed: int = 1) -> tuple[float, float]:
+    """Decoder CPU cost on the reference traffic (3 IMUs x 1 kHz, MOTOR_STATE at 1 kHz).
+
+    Returns:
+        (CPU time per frame [s], CPU fraction of one core spent decoding [-]).
+    """
+    rng = random.Random(seed)
+    frames: list[P.Frame] = []
+    for k in range(1000 * seconds):
+        frames += [
+            P.ImuSampleFrame(k, i, (rng.randint(-500, 500), 3, 8192), (1, -2, rng.randint(-9, 9)))
+            for i in range(N_IMUS)
+        ]
+        frames.append(P.MotorStateFrame(k, k % 65536, (k, -k, 0, 5, -5, 7), (100,) * 6, (1,) * 6))
+    stream = b"".join(P.encode(f, i % P.SEQ_MODULO) for i, f in enumerate(frames))
+    dec = P.StreamDecoder(N_IMUS, N_MOTORS)
+    c0 = time.process_time()
+    n = sum(len(dec.feed(stream[i : i + chunk])) for i in range(0, len(stream), chunk))
+    cpu = time.process_time() - c0
+    assert n == len(frames)
+    return cpu / n, cpu / seconds
+
+
 def _alarm(signum: int, frame: object) -> None:
     raise TimeoutError("fuzz run exceeded its time guard: a hang")
 
@@ -350,7 +378,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=100_000, help="mutated frames (default 1e5)")
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--hang-ms", type=float, default=100.0, help="feed() slower than this hangs")
+    ap.add_argument("--hang-ms", type=float, default=100.0, help="feed() using more CPU [ms] hangs")
     ap.add_argument("--guard-s", type=float, default=3600.0, help="SIGALRM guard on the run [s]")
     a = ap.parse_args(argv)
     signal.signal(signal.SIGALRM, _alarm)
@@ -366,8 +394,9 @@ def main(argv: list[str] | None = None) -> int:
     print("  by kind               " + ", ".join(f"{k} {r.kinds[k]:,}" for k in KINDS))
     print(f"  crashes               {r.crashes:>12,}")
     print(
-        f"  hangs                 {r.hangs:>12,}  (slowest feed() {r.slowest_feed_s * 1e3:.2f} ms;"
-        f" threshold {a.hang_ms:g} ms)"
+        f"  hangs                 {r.hangs:>12,}  (slowest feed(): CPU "
+        f"{r.slowest_feed_cpu_s * 1e3:.2f} ms, wall {r.slowest_feed_s * 1e3:.2f} ms;"
+        f" threshold {a.hang_ms:g} ms CPU)"
     )
     print(f"  accepted corrupted    {r.accepted_corrupted:>12,}")
     print(
@@ -385,6 +414,11 @@ def main(argv: list[str] | None = None) -> int:
         f"bytes discarded {s.bytes_discarded:,}"
     )
     print(f"  elapsed               {r.elapsed_s:>12.1f} s")
+    per_frame, share = decode_cost()
+    print(
+        f"decode cost on reference traffic (4000 frames/s, 4 kB reads): "
+        f"{per_frame * 1e6:.2f} us CPU per frame, {100 * share:.1f} % of one core"
+    )
     if r.first_crash:
         print(r.first_crash)
     bad = r.crashes or r.hangs or r.accepted_corrupted or r.resync_failures or r.silent_losses
