@@ -160,8 +160,12 @@ def imu_allan_check(
     ``seconds``; the full error model runs (turn-on bias, scale, misalignment,
     saturation, quantization). The Allan variance is averaged over the
     3 axes of ``n_imus`` IMUs (independent, identically configured channels),
-    then read as in the module docstring: N on the -1/2 slope
-    (``NOISE_TAU_WINDOW``), B as the minimum over tau <= seconds / 10.
+    then read as in the module docstring: N from the -1/2 slope line fitted
+    at tau in ``NOISE_TAU_WINDOW`` and read at 1 s (at tau = 1 s itself the
+    bias terms already add about 9 % at the defaults), B as the minimum over
+    tau <= seconds / 10 (at least 10 clusters), divided by 0.664.
+    At the defaults, over seeds 0-4, the ratios are 1.02 (gyro N, of which
+    quantization is 2 %), 1.00 (accel N) and 1.00 +- 0.02 (gyro B).
 
     Args:
         params: The configured IMU errors.

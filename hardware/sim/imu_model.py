@@ -53,6 +53,10 @@ accel cross-axis sensitivity     +-1 %                        0.01 (bound)
 output data rate                 1 kHz (one of the ODRs)      1000 Hz
 ===============================  ===========================  ========================
 
+Quantization adds white noise of LSB / sqrt(12 fs): at +-2000 dps (LSB
+1.065e-3 rad/s) the measured gyro N reads about 2 % above the configured one,
+as a real part's would; the accelerometer's share is 0.2 %.
+
 "Bound" figures are drawn uniformly in +-bound (so no simulated part is
 worse than the datasheet limit). TDK does not specify bias instability,
 random walk or timestamp jitter; those defaults are *not* datasheet

@@ -5,7 +5,8 @@ plant, stepping at 1 kHz, captures at the first tick at or after each grid
 time, stamped with that tick's time. Each pose gets independent noise:
 position N(0, position_noise_m^2) per axis, and orientation a right
 (body-frame) perturbation ``q exp(delta / 2)`` with the rotation vector
-``delta`` N(0, angle_noise_rad^2) per axis. Defaults are those of an optical
+``delta`` N(0, angle_noise_rad^2) per axis (quaternions stay unit to rounding
+if the true ones are). Defaults are those of an optical
 system with marker clusters (e.g. OptiTrack/Vicon: 240 Hz, 0.2 mm, 1 mrad).
 """
 
@@ -75,7 +76,8 @@ class MotionCapture:
         self._rng = rng
         self._block = block
         self._next = 0  # index of the next grid time k / rate_hz
-        self._noise = np.empty((0, 0, 6))
+        self._noise: list[list[list[float]]] = []
+        self._n = 0  # poses per capture the noise was drawn for
         self._row = 0
         self.captures = 0
 
@@ -105,37 +107,34 @@ class MotionCapture:
         Returns:
             The captured poses, stamped ``t``.
         """
-        poses = [tip, *disks]
-        n = len(poses)
-        if self._noise.shape[1] != n or self._row == self._noise.shape[0]:
+        n = len(disks) + 1
+        if self._n != n or self._row == self._block:
             self._draw(n)
-        w = self._noise[self._row]
+        noise = self._noise[self._row]
         self._row += 1
         self.captures += 1
-        pos = np.array([p.position for p in poses], dtype=np.float64)
-        q = np.array([p.quat for p in poses], dtype=np.float64)
-        pos += w[:, :3]
-        # Right-multiply by exp(delta): the perturbation is in the body frame.
-        half = 0.5 * w[:, 3:]
-        ang = np.sqrt(np.einsum("ij,ij->i", half, half))
-        c = np.cos(ang)
-        s = np.sinc(ang / math.pi)  # sin(ang) / ang, exact at 0
-        d = half * s[:, None]
-        w0, v = q[:, :1], q[:, 1:]
-        out = np.empty_like(q)
-        out[:, 0] = w0[:, 0] * c - np.einsum("ij,ij->i", v, d)
-        out[:, 1:] = w0 * d + c[:, None] * v + np.cross(v, d)
-        out /= np.sqrt(np.einsum("ij,ij->i", out, out))[:, None]
-        pl = pos.tolist()
-        ql = out.tolist()
+        # Plain floats: for ~16 poses this beats numpy's per-call overhead 2x.
         new = tuple.__new__
-        made = [new(Pose, (tuple(a), tuple(b))) for a, b in zip(pl, ql, strict=True)]
-        return GroundTruth(t, made[0], tuple(made[1:]))
+        out = []
+        for pose, (u, v, w, e, f, g, h) in zip((tip, *disks), noise, strict=True):
+            x, y, z = pose.position
+            a, b, c, d = pose.quat
+            # q * dq: the noise rotation acts in the body frame.
+            out.append(new(Pose, ((x + u, y + v, z + w),
+                                  (a * e - b * f - c * g - d * h, a * f + b * e + c * h - d * g,
+                                   a * g - b * h + c * e + d * f, a * h + b * g - c * f + d * e))))
+        return GroundTruth(t, out[0], tuple(out[1:]))
 
     def _draw(self, n: int) -> None:
+        """Draw the noise of the next ``block`` captures of ``n`` poses."""
         p = self.params
         z = self._rng.standard_normal((self._block, n, 6))
-        z[..., :3] *= p.position_noise_m
-        z[..., 3:] *= p.angle_noise_rad
-        self._noise = z
+        half = 0.5 * p.angle_noise_rad * z[..., 3:]
+        ang = np.sqrt(np.sum(half * half, axis=-1, keepdims=True))
+        noise = np.empty((self._block, n, 7))
+        noise[..., :3] = p.position_noise_m * z[..., :3]
+        noise[..., 3:4] = np.cos(ang)
+        noise[..., 4:] = half * np.sinc(ang / math.pi)  # sin(ang) / ang, exact at 0
+        self._noise = noise.tolist()
+        self._n = n
         self._row = 0
