@@ -1,0 +1,346 @@
+"""The simulated robot: the MuJoCo plant behind :class:`hardware.interface.Robot`.
+
+Lockstep: each :meth:`SimRobot.write` applies the motor setpoints and
+advances the plant by one control period (``substeps`` MuJoCo steps). The
+samples of that period are returned by the next :meth:`SimRobot.read`:
+
+- IMU samples at the IMU rate: the MuJoCo gyro and accelerometer of each IMU
+  site (true values, in the IMU frame), through the IMU error model. A sample
+  is stamped with the time at which MuJoCo evaluated the sensors, the start of
+  the step that computed it.
+- The motor encoder angles at the time of the read (quantized shaft angles).
+- Motion-capture captures (noisy tip and disk poses) due in the period.
+
+:meth:`SimRobot.truth` gives the exact current poses for metrics. A diverging
+plant (NaN or huge state) raises :class:`~hardware.errors.SimulationError`
+naming the time; every frame returned before it is valid and no NaN is ever
+returned.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from hardware.description import RobotDescription
+from hardware.errors import SimulationError
+from hardware.interface import Robot
+from hardware.messages import GroundTruth, ImuSample, MotorCommand, Pose, SensorFrame
+from hardware.sim.config import SimConfig, load_sim_config
+from hardware.sim.imu_model import ImuModel
+from hardware.sim.mocap import MotionCapture
+from hardware.sim.model import _TINY_MASS, PlantModel, build_robot
+from hardware.sim.motors import MotorModel
+
+Array = NDArray[np.float64]
+
+#: |qvel|^2 beyond which the plant is taken as diverged [rad^2/s^2].
+_HUGE = 1e12
+
+
+@dataclass(frozen=True)
+class Push:
+    """A force on a disk for a while.
+
+    Attributes:
+        disk: Disk index, base to tip (as ``Kinematics.disks``) [-].
+        force: Force in the base frame, applied at the disk centre [N].
+        start: Start time [s].
+        duration: Duration [s].
+    """
+
+    disk: int
+    force: tuple[float, float, float]
+    start: float
+    duration: float
+
+
+class SimRobot(Robot):
+    """The MuJoCo plant as a robot.
+
+    Args:
+        desc: The robot description.
+        sim_config: Plant configuration (default: ``config/sim.toml``).
+        seed: Seed of every random quantity (IMU parts and noise, motion
+            capture noise) [-].
+
+    Raises:
+        ConfigError: If the model or the configuration is invalid.
+    """
+
+    lockstep = True
+
+    def __init__(self, desc: RobotDescription, sim_config: SimConfig | None = None,
+                 seed: int = 0) -> None:
+        super().__init__(desc)
+        self.cfg = sim_config if sim_config is not None else load_sim_config()
+        self.seed = seed
+        self.plant: PlantModel = build_robot(desc, self.cfg)
+        self.model = self.plant.model
+        integ = self.cfg.integration
+        self._dt = integ.timestep
+        self._substeps = integ.substeps
+        imu_period = 1.0 / self.cfg.imu.rate_hz
+        every = imu_period / self._dt
+        if abs(every - round(every)) > 1e-6 or round(every) < 1:
+            raise SimulationError(
+                f"{self.cfg.source}: the IMU period {imu_period:g} s (imu.rate_hz) must be a "
+                f"whole number of timesteps ({self._dt:g} s)")
+        self._imu_every = int(round(every))
+        self.data = mujoco.MjData(self.model)
+        self._pushes: list[tuple[int, Array, float, float]] = []
+        self._diverged: float | None = None
+        self._payload = self.cfg.loads.payload
+        self.connected = False
+
+    # ----------------------------------------------------------------- life cycle
+    def connect(self) -> None:
+        """Reset the plant straight at rest, pretensioned, and settle it; t = 0 after."""
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        ss = np.random.SeedSequence(self.seed)
+        imu_seq, mocap_seq = ss.spawn(2)
+        self.imu = ImuModel(self.cfg.imu, self.desc.n_imus, np.random.default_rng(imu_seq))
+        self.mocap = MotionCapture(self.cfg.mocap, np.random.default_rng(mocap_seq))
+        ms = self.cfg.motors
+        self.motors = MotorModel(self.desc.n_motors, self.desc.motors, ms.servo_bandwidth,
+                                 self._dt, ms.backlash, ms.quantize_encoder)
+        self.motors.reset()
+        self._pushes.clear()
+        self._diverged = None
+        self.set_payload(self._payload)
+        # preallocated views into MuJoCo's arrays (valid for the life of self.data)
+        self._ctrl = d.ctrl
+        self._qvel = d.qvel
+        sd = d.sensordata
+        n = self.desc.n_imus
+        g0, a0 = self.plant.gyro_adr, self.plant.acc_adr
+        self._gyro = sd[g0 : g0 + 3 * n].reshape(n, 3)
+        self._acc = sd[a0 : a0 + 3 * n].reshape(n, 3)
+        self._xfrc = d.xfrc_applied
+        self._wind = np.ascontiguousarray(self.plant.winding)
+        self._rest = self.plant.rest_ctrl.copy()
+        self._tmp = np.zeros(self.model.nu)
+        self._spool = np.zeros(self.desc.n_motors)
+        self._shape = (self.desc.n_motors,)
+        self._unclamped = (False,) * self.desc.n_motors
+        self._imu_buf: list[ImuSample] = []
+        self._truth_buf: list[GroundTruth] = []
+        self._apply_motors()
+        n_settle = int(round(self.cfg.integration.settle_time / self._dt))
+        for _ in range(n_settle):
+            mujoco.mj_step(m, d)
+        self._check(0.0)
+        d.time = 0.0
+        self._steps = 0
+        self.connected = True
+
+    def close(self) -> None:
+        """Hold the motors where they are (nothing to release). Safe to call twice."""
+        self.connected = False
+
+    # ----------------------------------------------------------------- I/O
+    def read(self) -> SensorFrame:
+        """Everything measured since the previous read.
+
+        Raises:
+            SimulationError: If the plant diverged, or before ``connect``.
+        """
+        self._require()
+        frame = SensorFrame(
+            t=self.data.time,
+            imu=tuple(self._imu_buf),
+            motor_angles=self.motors.encoder(),
+            truth=tuple(self._truth_buf),
+        )
+        self._imu_buf.clear()
+        self._truth_buf.clear()
+        return frame
+
+    def write(self, cmd: MotorCommand) -> MotorCommand:
+        """Apply setpoints and advance the plant by one control period.
+
+        Args:
+            cmd: Motor setpoints [rad].
+
+        Returns:
+            The command applied, clamped to the stroke, with ``clamped`` flags.
+
+        Raises:
+            TdcrError: If the command holds NaN/inf or has the wrong size.
+            SimulationError: If the plant diverges (the time is named).
+        """
+        self._require()
+        applied = self._clamp(cmd)
+        self.motors.set_target(applied.angles)
+        m, d = self.model, self.data
+        imu, mocap = self.imu, self.mocap
+        for _ in range(self._substeps):
+            self.motors.step()
+            self._apply_motors()
+            t = d.time
+            if self._pushes:
+                self._apply_pushes(t)
+            mujoco.mj_step(m, d)
+            self._steps += 1
+            v2 = self._qvel.dot(self._qvel)
+            if not v2 < _HUGE:  # also catches NaN
+                self._check(t)
+            if self._steps % self._imu_every == 0:
+                self._imu_buf.extend(imu.sample(t, self._gyro, self._acc))
+            if mocap.due(t):
+                tip, disks = self._poses()
+                self._truth_buf.append(mocap.capture(t, tip, disks))
+        return applied
+
+    # ----------------------------------------------------------------- extras
+    @property
+    def time(self) -> float:
+        """Plant time [s]."""
+        return float(self.data.time)
+
+    @property
+    def true_imu_bias(self) -> Array:
+        """Current total gyro bias of every IMU (n, 3) [rad/s]."""
+        self._require()
+        return self.imu.true_gyro_bias
+
+    @property
+    def payload(self) -> float:
+        """Tip payload [kg]."""
+        return self._payload
+
+    def tendon_tensions(self) -> Array:
+        """Tension of every tendon (0 when slack) [N]."""
+        return -np.asarray(self.data.actuator_force, dtype=float)
+
+    def set_payload(self, kg: float) -> None:
+        """Change the tip payload (at run time).
+
+        Args:
+            kg: Payload mass [kg], a solid sphere of ``loads.payload_radius``.
+
+        Raises:
+            SimulationError: If ``kg`` is negative or not finite.
+        """
+        if not (math.isfinite(kg) and kg >= 0.0):
+            raise SimulationError(f"payload must be a finite mass >= 0 kg, got {kg!r}")
+        m = self.model
+        b = self.plant.payload_body
+        new = max(kg, _TINY_MASS)
+        delta = new - float(m.body_mass[b])
+        m.body_mass[b] = new
+        m.body_inertia[b] = max(0.4 * new * self.cfg.loads.payload_radius**2, _TINY_MASS)
+        while True:  # keep the subtree masses consistent (used by mj_comPos)
+            m.body_subtreemass[b] += delta
+            if b == 0:
+                break
+            b = int(m.body_parentid[b])
+        self._payload = kg
+
+    def push(self, disk: int, force_n: Array | tuple[float, float, float], start_s: float,
+             duration_s: float) -> Push:
+        """Schedule a force on a disk.
+
+        Args:
+            disk: Disk index, base to tip [-].
+            force_n: Force (3,) in the base frame, at the disk centre [N].
+            start_s: Start time [s].
+            duration_s: Duration [s].
+
+        Returns:
+            The scheduled push.
+
+        Raises:
+            SimulationError: On a bad disk index, force or time.
+        """
+        n = len(self.plant.disk_bodies)
+        if not 0 <= disk < n:
+            raise SimulationError(f"push: disk {disk} out of range 0..{n - 1}")
+        f = np.asarray(force_n, dtype=float)
+        if f.shape != (3,) or not np.all(np.isfinite(f)):
+            raise SimulationError(f"push: force must be 3 finite numbers [N], got {force_n!r}")
+        if not (math.isfinite(start_s) and math.isfinite(duration_s) and duration_s > 0.0):
+            raise SimulationError(
+                f"push: start {start_s!r} s and duration {duration_s!r} s must be finite, "
+                "duration > 0")
+        self._pushes.append((self.plant.disk_bodies[disk], f, start_s, start_s + duration_s))
+        return Push(disk, (float(f[0]), float(f[1]), float(f[2])), start_s, duration_s)
+
+    def truth(self) -> GroundTruth:
+        """Exact current tip and disk poses in the base frame (for metrics)."""
+        self._require()
+        mujoco.mj_kinematics(self.model, self.data)
+        tip, disks = self._poses()
+        return GroundTruth(float(self.data.time), tip, disks)
+
+    # ----------------------------------------------------------------- internals
+    def _require(self) -> None:
+        if self._diverged is not None:
+            raise SimulationError(
+                f"the plant diverged at t = {self._diverged:.4f} s (NaN or huge state); "
+                "the data read before that time is valid, the run must stop")
+        if not self.connected:
+            raise SimulationError("SimRobot is not connected: call connect() first")
+
+    def _check(self, t: float) -> None:
+        v2 = float(self._qvel.dot(self._qvel)) if hasattr(self, "_qvel") else 0.0
+        ok = math.isfinite(v2) and v2 < _HUGE and bool(np.all(np.isfinite(self.data.qpos)))
+        if not ok:
+            self._diverged = t
+            raise SimulationError(
+                f"the plant diverged at t = {t:.4f} s (NaN or huge state, |qvel|^2 = {v2:.3g});"
+                " the data read before that time is valid, the run must stop")
+
+    def _clamp(self, cmd: MotorCommand) -> MotorCommand:
+        # Robot.clamp costs ~10 us; a command inside the stroke (the usual case)
+        # takes this equivalent fast path, anything else (NaN, inf, wrong size,
+        # outside the stroke) goes through Robot.clamp.
+        a = cmd.angles
+        s = self.desc.motors.stroke
+        if (type(a) is np.ndarray and a.shape == self._shape and a.dtype == np.float64
+                and a.max() <= s and a.min() >= -s):
+            return MotorCommand(cmd.t, a.copy(), self._unclamped)
+        return self.clamp(cmd)
+
+    def _apply_motors(self) -> None:
+        self._spool[:] = self.motors.spool_list()
+        np.dot(self._wind, self._spool, out=self._tmp)
+        np.add(self._rest, self._tmp, out=self._ctrl)
+
+    def _apply_pushes(self, t: float) -> None:
+        d = self.data
+        keep = []
+        for body, f, t0, t1 in self._pushes:
+            self._xfrc[body, :] = 0.0
+            if t1 > t:
+                keep.append((body, f, t0, t1))
+        for body, f, t0, _t1 in keep:
+            if t >= t0:
+                # xfrc_applied acts at the body's centre of mass: add the moment
+                # that moves it to the disk centre.
+                r = d.xpos[body] - d.xipos[body]
+                self._xfrc[body, :3] += f
+                self._xfrc[body, 3] += r[1] * f[2] - r[2] * f[1]
+                self._xfrc[body, 4] += r[2] * f[0] - r[0] * f[2]
+                self._xfrc[body, 5] += r[0] * f[1] - r[1] * f[0]
+        self._pushes[:] = keep
+
+    def _poses(self) -> tuple[Pose, tuple[Pose, ...]]:
+        d = self.data
+        pos = d.xpos
+        quat = d.xquat
+        disks = tuple(
+            Pose((float(pos[b, 0]), float(pos[b, 1]), float(pos[b, 2])),
+                 (float(quat[b, 0]), float(quat[b, 1]), float(quat[b, 2]), float(quat[b, 3])))
+            for b in self.plant.disk_bodies
+        )
+        last = self.plant.disk_bodies[-1]
+        z = d.xmat[last].reshape(3, 3)[:, 2] * self.plant.tool_offset
+        p = pos[last] + z
+        tip = Pose((float(p[0]), float(p[1]), float(p[2])), disks[-1].quat)
+        return tip, disks
