@@ -146,8 +146,8 @@ def main() -> None:
         print(f"{seed:4d} {vals} {r['gyro_bias_instability_tau']:7.1f} "
               f"{r['accel_bias_instability_tau']:7.1f} {dt:5.1f}")
         last = r
-    print("\nquantity                       configured    measured(seed 0..)  ratio mean  "
-          "std     min     max")
+    print(f"\n{'quantity':24s} {'configured':>12s} {'measured':>12s}  {'unit':15s} "
+          f"{'ratio':>7s} {'std':>7s} {'min':>7s} {'max':>7s}   (measured, ratio: mean over seeds)")
     for k, unit in KEYS:
         v = np.array(ratios[k])
         sd = v.std(ddof=1) if v.size > 1 else math.nan
