@@ -206,7 +206,7 @@ class SimRobot(Robot):
     @property
     def true_imu_bias(self) -> Array:
         """Current total gyro bias of every IMU (n, 3) [rad/s]."""
-        self._require()
+        self._require(io=False)
         return self.imu.true_gyro_bias
 
     @property
@@ -273,18 +273,18 @@ class SimRobot(Robot):
 
     def truth(self) -> GroundTruth:
         """Exact current tip and disk poses in the base frame (for metrics)."""
-        self._require()
+        self._require(io=False)
         mujoco.mj_kinematics(self.model, self.data)
         tip, disks = self._poses()
         return GroundTruth(float(self.data.time), tip, disks)
 
     # ----------------------------------------------------------------- internals
-    def _require(self) -> None:
+    def _require(self, io: bool = True) -> None:
         if self._diverged is not None:
             raise SimulationError(
                 f"the plant diverged at t = {self._diverged:.4f} s (NaN or huge state); "
                 "the data read before that time is valid, the run must stop")
-        if not self.connected:
+        if not (self.connected if io else hasattr(self, "imu")):
             raise SimulationError("SimRobot is not connected: call connect() first")
 
     def _check(self, t: float) -> None:
