@@ -7,6 +7,7 @@ median / p99 / max per tick. ``--accuracy`` also solves every 10th QP exactly
 difference in dq.
 
     .venv/bin/python bench/ik_cost.py [--ticks 5000] [--attitude] [--accuracy]
+        [--no-polish] [--eps 1e-3] [--damping-only]
 """
 
 from __future__ import annotations
@@ -18,7 +19,15 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.ik import IkReference, IkSolver, default_limits, default_tasks
+from controller.ik import (
+    DampingTask,
+    IkReference,
+    IkSolver,
+    OsqpTuning,
+    PostureTask,
+    default_limits,
+    default_tasks,
+)
 from controller.smoothing import MotorSmoother
 from estimation.kinematics import Kinematics
 from hardware.description import load_description
@@ -38,13 +47,20 @@ def main() -> int:
     ap.add_argument("--attitude", action="store_true", help="add the roll/pitch task")
     ap.add_argument("--accuracy", action="store_true", help="compare with an exact solve")
     ap.add_argument("--no-codegen", action="store_true", help="CasADi VM instead of C")
+    ap.add_argument("--no-polish", action="store_true", help="ADMM answers only")
+    ap.add_argument("--eps", type=float, default=1e-3, help="OSQP eps_abs = eps_rel [-]")
+    ap.add_argument("--damping-only", action="store_true",
+                    help="regularise the null space by damping 1/rad instead of the posture task")
     args = ap.parse_args()
 
     desc = load_description()
     kin = Kinematics(desc)
     dt = args.dt
-    ik = IkSolver(kin, default_tasks(args.attitude), default_limits(), dt,
-                  codegen=not args.no_codegen)
+    tasks = default_tasks(args.attitude)
+    if args.damping_only:
+        tasks = [t for t in tasks if not isinstance(t, PostureTask)] + [DampingTask(1.0)]
+    tuning = OsqpTuning(eps_abs=args.eps, eps_rel=args.eps, polishing=not args.no_polish)
+    ik = IkSolver(kin, tasks, default_limits(), dt, tuning, codegen=not args.no_codegen)
     m = desc.motors
     mm = kin.motor_matrix
     q = np.array([0.3, 0.1, -0.2, 0.4, 0.5, -0.3])
@@ -84,7 +100,7 @@ def main() -> int:
         t3 = time.perf_counter()
         t_ik[k] = t1 - t0
         t_sm[k] = t3 - t2
-        if exact is not None and k % 10 == 0 and res.status == "solved":
+        if exact is not None and k % 10 == 0 and res.ok:
             worst = max(worst, float(np.abs(res.dq - x).max()))
             checks += 1
         q = res.q_cmd
@@ -110,7 +126,8 @@ def main() -> int:
     print(f"tip tracking error (command, exact FK) median {np.median(err[warm]) * 1e3:.3f} mm,"
           f" max {err[warm].max() * 1e3:.3f} mm")
     if exact is not None:
-        print(f"max |dq - exact| over {checks} solved checks: {worst:.2e} rad")
+        print(f"max |dq - exact| over {checks} accepted checks: {worst:.2e} rad "
+              f"(polishing {'off' if args.no_polish else 'on'}, eps {args.eps:g})")
     return 0
 
 

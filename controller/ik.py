@@ -11,20 +11,41 @@ Each control tick solves, over the configuration step dq (2n entries),
 with e = dt x_d_dot + K (x_d - x_hat): the tasks close the loop on the
 *estimate* (J at q_hat, x_hat measured or FK(q_hat)), while the limits apply
 to the *command* q_cmd, which integrates dq. Under payload q_hat differs from
-q_cmd, and that integral is what compensates the sag.
+q_cmd, and that integral is what compensates the sag. A command found
+outside a position limit (cone, stroke) is only asked back at a recovery
+rate, so the QP stays feasible.
 
 The structure follows mink: :class:`Task` objects return residual pieces
 (J, e, W) and :class:`Limit` objects return constraint rows (A, l, u), as
 CasADi expressions of one symbolic :class:`QpContext`. :class:`IkSolver`
-stacks them once into a single compiled function (the tip Jacobians of
-:class:`~estimation.kinematics.Kinematics` inlined) and one fixed-sparsity
-OSQP problem; each tick only P, q, l and u are updated in place and the
-solve is warm-started.
+stacks them once into a single function (the tip Jacobians of
+:class:`~estimation.kinematics.Kinematics` inlined, compiled to C when a
+compiler is found) and one fixed-sparsity OSQP problem; each tick only P, q,
+l and u are updated in place and the solve is warm-started.
 
-Scaling, for accuracy at fixed tolerances: the solver variable is
-z = dq / s with s = q_dot_max dt (the box becomes |z| <= 1), every constraint
-row is normalised in z-space and the cost is divided by its largest diagonal
-entry. Limits are shrunk by a small margin for the solver, and every answer
+Accuracy, including the Jacobian's null space (NOTES.md: at default
+tolerances OSQP can be off by the box size there):
+
+- the solver variable is z = dq / s with s = q_dot_max dt (the rate box is
+  |z| <= 1), rows are normalised in z-space (coinciding rows merged) and the
+  cost is divided by its largest diagonal entry, so tolerances are fractions
+  of one tick's reach;
+- polishing is always on, and an auxiliary variable pinned to 0 keeps its
+  active set non-empty, so it runs on every tick (see :class:`IkSolver`);
+- a polish is accepted only with zero residuals and complementarity; else
+  ADMM goes on at 1e-7 and polishes again (0.1 % of ticks on a 5 cm circle,
+  1 % on a 15 cm one that keeps the rate limits active); an answer that still
+  breaks a limit by a hair is scaled back toward dq = 0 (``scaled_back``);
+- the default tasks carry a posture term, which keeps the null space
+  curvature about 5e-4 of the largest.
+
+Measured on a 5 cm circle (``bench/ik_cost.py --accuracy``) against an exact
+active-set solve: 2e-15 rad with the position task, 2e-9 rad with roll/pitch
+too (the 1e-6 solver margin); without polishing 1.6e-3 rad at eps 1e-3 and
+7e-6 rad at eps 1e-5. With damping in place of the posture term, polishing
+misses often (retries on 8-40 % of ticks) and errors reach 2e-4 rad.
+
+Safety: limits are shrunk by a small margin for the solver, and every answer
 is checked against the unshrunk limits before it is accepted, so a command
 never leaves them whatever OSQP returns. A tick whose answer is not accepted
 holds the last command (dq = 0), sets ``ok`` False and is counted.
@@ -752,20 +773,28 @@ class IkSolver:
         up_s = ca.vertcat(ca.fmax(up_v - marg, mid), 0.0)
         gap = ca.mmin(ca.vertcat(up_v - lo_v, 1.0))
 
-        # One output vector, so one finiteness check covers everything the QP uses.
-        data = ca.vertcat(px, q_z, 0.0, lo_s, up_s, lo_v, up_v, gap)
+        # One output vector whose last entry is finite only if everything the QP
+        # uses is: the inputs enter too, since fmin/fmax clipping drops NaN.
+        used = ca.sum1(q_hat) + ca.sum1(q_cmd) + ca.if_else(use_meas > 0.5, ca.sum1(meas), 0.0)
+        if self._need_position:
+            used += ca.sum1(ref[0:6])
+        if self._need_attitude:
+            used += ca.sum1(ref[6:10])
+        body = ca.vertcat(px, q_z, 0.0, lo_s, up_s, lo_v, up_v, gap)
+        data = ca.vertcat(body, ca.sum1(body) + 1e-300 * used)
         self._f_prepare = ca.Function("tdcr_ik_prepare", inputs, [data])
         fun, self.backend = compile_c(self._f_prepare) if codegen else (
             self._f_prepare, "sx (codegen off)")
         self._prep = FastFunction(fun)
         self._prep.args[2][3] = 1.0  # identity quaternion while no pose is measured
-        cuts = np.cumsum([0, px.numel(), n + 1, m + 1, m + 1, m, m, 1])
+        cuts = np.cumsum([0, px.numel(), n + 1, m + 1, m + 1, m, m, 1, 1])
         buf = self._prep.res[0]
         self._px, self._qz, self._ls, self._us, self._lo, self._up = (
             buf[cuts[i] : cuts[i + 1]] for i in range(6)
         )
         self._data = buf
         self._gap_index = int(cuts[6])
+        self._flag_index = int(cuts[7])
 
         # Acceptance check and the step back in dq units, evaluated in place
         # on the solution copy, the prepare output and the q_cmd input.
@@ -953,7 +982,7 @@ class IkSolver:
         iters = 0
         polished = False
         data = self._data
-        if not math.isfinite(data.sum()):
+        if not math.isfinite(data[self._flag_index]):
             code = STATUS_NONFINITE
         elif data[self._gap_index] < 0.0:
             code = STATUS_EMPTY_BOUNDS

@@ -334,6 +334,25 @@ def test_limits_hold_at_the_workspace_boundary(kin, target):
     assert counts.get("solved", 0) >= 1490  # and kept moving: no stall on the boundary
 
 
+def test_a_command_outside_the_cone_is_brought_back_at_the_recovery_rate(kin):
+    recovery = 0.5  # BendConeLimit default [rad/s]
+    ik = IkSolver(kin, default_tasks(), default_limits(), DT, codegen=False)
+    theta_c = kin.desc.sections[0].max_bend * math.cos(math.pi / FACETS)
+    q_cmd = np.array([1.02 * theta_c, 0.0, 0.0, 0.0, 0.0, 0.0])
+    # Ask for even more bending: only the limit pulls the command back.
+    target = kin.tip(np.array([1.3 * theta_c, 0, 0, 0, 0, 0]))[0]
+    prev = -polygon_rows(kin, q_cmd)[1].min()
+    for _ in range(200):
+        res = ik.step(q_cmd, None, IkReference(target, np.zeros(3)), q_cmd)
+        assert res.ok
+        q_cmd = res.q_cmd
+        over = -polygon_rows(kin, q_cmd)[1].min()
+        # At least the recovery rate while outside; once inside it stays inside.
+        assert over <= max(prev - recovery * DT, 0.0) + 1e-12
+        prev = over
+    assert prev <= 0
+
+
 # --------------------------------------------------------------------------- failures
 class _Rows(Limit):
     """Fixed rows on dq, for forcing infeasibility."""
@@ -370,6 +389,19 @@ def test_nonfinite_input_holds_the_command_and_is_counted(kin):
     np.testing.assert_array_equal(res.q_cmd, good.q_cmd)
     assert ik.failures == 3 and ik.status_counts["nonfinite_input"] == 3
     assert ik.step(q, None, ref, good.q_cmd).ok  # recovers on the next good tick
+
+
+def test_nonfinite_command_is_caught_even_where_only_limits_see_it(kin):
+    # Without a posture term q_cmd enters only the bounds, which clip NaN away.
+    ik = IkSolver(kin, [TipPositionTask()], default_limits(), DT, codegen=False)
+    q = np.array([0.2, 0.1, 0.0, -0.1, 0.3, 0.0])
+    ref = IkReference(kin.tip(q)[0] + 0.01, np.zeros(3))
+    good = ik.step(q, None, ref, q)
+    bad = q.copy()
+    bad[0] = np.nan
+    res = ik.step(q, None, ref, bad)
+    assert res.status == "nonfinite_input"
+    np.testing.assert_array_equal(res.q_cmd, good.q_cmd)
 
 
 def test_nonfinite_command_without_history_is_an_error(kin):
