@@ -23,7 +23,7 @@ Two ruckig control interfaces are offered:
   velocity unless given. Ruckig treats that state as fixed, so once the
   output is ahead of a moving target it plans a loop back through it: on
   the IK's command while tracking a circle with roll/pitch this swung up to
-  0.36 rad, against 0.018 rad in the velocity interface (both at the
+  0.36 rad, against 0.014 rad in the velocity interface (both at the
   reference limits). Without the target acceleration it is worse still
   (0.24 rad on a 1.5 rad, 0.5 Hz sine, against 6 mrad with it).
 
