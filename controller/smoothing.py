@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -49,6 +49,7 @@ import ruckig
 from numpy.typing import ArrayLike, NDArray
 
 from estimation.compiled import FastFunction
+from hardware.description import RobotDescription
 from hardware.errors import ConfigError, SolverError
 
 Array = NDArray[np.float64]
@@ -169,6 +170,32 @@ class MotorSmoother:
         self._fresh = True
         self.reset(p0)
         self._post.args[3][:] = 0.0
+
+    @classmethod
+    def from_description(cls, desc: RobotDescription, dt: float,
+                         initial_position: ArrayLike | None = None,
+                         **options: Any) -> MotorSmoother:
+        """A smoother with the motor limits of a robot description.
+
+        Args:
+            desc: The robot description (``desc.motors`` gives the limits).
+            dt: Control period [s].
+            initial_position: Starting motor angles [rad]; zeros if None.
+            **options: Further :class:`MotorSmoother` arguments.
+        """
+        m = desc.motors
+        return cls(desc.n_motors, dt, m.max_velocity, m.max_acceleration, m.max_jerk,
+                   initial_position, **options)
+
+    @property
+    def velocity(self) -> Array:
+        """Velocity of the setpoint (n,) [rad/s] (a copy)."""
+        return np.array(self._inp.current_velocity, float)
+
+    @property
+    def acceleration(self) -> Array:
+        """Acceleration of the setpoint (n,) [rad/s^2] (a copy)."""
+        return np.array(self._inp.current_acceleration, float)
 
     # ------------------------------------------------------------------ build
     def _build_pre(self) -> ca.Function:
@@ -301,9 +328,7 @@ class MotorSmoother:
     # ------------------------------------------------------------- inspection
     def state(self) -> tuple[Array, Array, Array]:
         """Copies of the setpoint [rad], its velocity [rad/s] and acceleration [rad/s^2]."""
-        inp = self._inp
-        return (self.position.copy(), np.array(inp.current_velocity, float),
-                np.array(inp.current_acceleration, float))
+        return self.position.copy(), self.velocity, self.acceleration
 
     def reset(self, position: Array) -> None:
         """Restart at rest at ``position`` (n,) [rad]; lag statistics are kept."""

@@ -219,8 +219,14 @@ def test_ruckig_failure_is_a_solver_error_naming_the_state():
 def test_configuration_from_the_description_and_bad_values():
     desc = load_description()
     m = desc.motors
-    sm = MotorSmoother(desc.n_motors, DT, m.max_velocity, m.max_acceleration, m.max_jerk)
-    assert sm.n == 6 and np.all(sm.max_velocity == m.max_velocity)
+    sm = MotorSmoother.from_description(desc, DT, interface="position")
+    assert sm.n == desc.n_motors == 6 and sm.interface == "position"
+    assert np.all(sm.max_velocity == m.max_velocity) and np.all(sm.max_jerk == m.max_jerk)
+    sm.update(np.ones(6), np.zeros(6))
+    np.testing.assert_array_equal(sm.velocity, sm.state()[1])
+    assert np.all(sm.acceleration > 0)  # moving off toward the target
+    with pytest.raises(ConfigError, match="interface"):
+        MotorSmoother(6, DT, 1.0, 1.0, 1.0, interface="torque")
     with pytest.raises(ConfigError, match="max_jerk"):
         MotorSmoother(6, DT, 1.0, 1.0, -1.0)
     with pytest.raises(ConfigError, match="max_velocity"):
