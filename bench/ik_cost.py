@@ -78,9 +78,10 @@ def main() -> int:
 
         exact = active_set_qp
 
+    qs = np.empty((args.ticks, kin.n_q))
+    ps = np.empty((args.ticks, 3))
     t_ik = np.empty(args.ticks)
     t_sm = np.empty(args.ticks)
-    err = np.empty(args.ticks)
     worst = 0.0
     checks = 0
     for k in range(args.ticks):
@@ -104,8 +105,11 @@ def main() -> int:
             worst = max(worst, float(np.abs(res.dq - x).max()))
             checks += 1
         q = res.q_cmd
-        err[k] = np.linalg.norm(kin.tip(q)[0] - pos)
+        qs[k] = q
+        ps[k] = pos
 
+    # Tracking error after the loop, so FK calls do not disturb the timings.
+    err = np.array([np.linalg.norm(kin.tip(qk)[0] - pk) for qk, pk in zip(qs, ps, strict=True)])
     s = ik.summary()
     warm = slice(min(200, args.ticks // 10), None)
     print(f"reference robot, dt = {dt * 1e3:g} ms, {args.ticks} ticks, circle r = "
@@ -114,7 +118,7 @@ def main() -> int:
           f"{ik.m} limit rows")
     print(f"{'per tick [us]':34s} {'median':>8s} {'p99':>8s} {'max':>8s}")
     print(f"{'IK step (Jacobians + QP), caller':34s} {_stats(t_ik)}")
-    print(f"{'  of which OSQP solve':34s} {_stats(ik.recent()[1])}")
+    print(f"{'  of which OSQP solve + check':34s} {_stats(ik.recent()[1])}")
     print(f"{'smoother update (ruckig)':34s} {_stats(t_sm)}")
     print(f"IK: {s['status_counts']}, failures {s['failures']}, polish retries "
           f"{s['polish_retries']}, iterations median {s['iterations']['median']:g} "

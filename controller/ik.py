@@ -124,7 +124,8 @@ class IkResult(NamedTuple):
         dq: Configuration step actually applied (zero on failure) [rad].
         q_cmd: The new commanded configuration q_cmd + dq [rad].
         status: Solver status name (``solved`` or why the tick was held).
-        solve_time_s: Wall time of the OSQP solve call [s].
+        solve_time_s: Wall time of the OSQP solve (and retry, if any) with the
+            acceptance check of its answer [s].
         step_time_s: Wall time of the whole step, Jacobians included [s].
         ok: Whether the step was accepted; False means the last command is held.
         iterations: ADMM iterations [-].
