@@ -1,0 +1,401 @@
+"""Telemetry: the .rrd verifies, batching, shape rate, partial batches, values, links."""
+
+from __future__ import annotations
+
+import math
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun as rr
+from rerun.chunk import RrdReader
+from scipy.spatial.transform import Rotation
+
+import controller.telemetry as T
+from controller.telemetry import ENTITY_TREE, Telemetry, loopback_url, shape_function
+from estimation.kinematics import Kinematics
+from hardware.errors import ConfigError, DataError, LinkError
+from hardware.messages import GroundTruth, ImuSample, Pose
+
+ROOT = Path(__file__).resolve().parents[2]
+ESTS = ("tendon", "paper", "fused")
+RATE = 1000.0
+MOCAP_EVERY = 4  # 250 Hz
+
+
+@pytest.fixture(scope="module")
+def kin(desc):
+    return Kinematics(desc)
+
+
+def _wxyz(r):
+    x, y, z, w = Rotation.from_matrix(r).as_quat()
+    return (float(w), float(x), float(y), float(z))
+
+
+def q_of(t: float, k: int) -> np.ndarray:
+    """A smooth configuration per estimator k (estimators differ by an offset)."""
+    return 0.4 * np.sin(0.7 * t + np.arange(6)) + 0.02 * k
+
+
+def truth_of(kin, t: float) -> GroundTruth:
+    q = q_of(t, 0) * 1.05
+    p, r = kin.disk_frames(q)
+    tp, tr = kin.tip(q)
+    return GroundTruth(t, Pose(tuple(tp), _wxyz(tr)),
+                       tuple(Pose(tuple(pi), _wxyz(ri)) for pi, ri in zip(p, r, strict=True)))
+
+
+def session(kin, tmp_path: Path, ticks: int, t0: float = -0.5, truth: bool = True,
+            close: bool = True, **kw) -> Telemetry:
+    """Drive a telemetry session with synthetic ticks (1 kHz) and truth (250 Hz)."""
+    tel = Telemetry(tmp_path / "run", kin, ESTS, rate_hz=RATE, **kw)
+    qs = {e: np.zeros(6) for e in ESTS}
+    for k in range(ticks):
+        t = t0 + k / RATE
+        for j, e in enumerate(ESTS):
+            qs[e][:] = q_of(t, j)
+        imu = tuple(ImuSample(i, t + 10.0, (0.01 * i, 0.02, math.sin(t)), (0.0, 0.1 * i, 9.81))
+                    for i in range(3))
+        alpha = kin.motor_matrix @ qs["fused"]
+        tel.tick(t, qs, qs["fused"], np.array([0.05, 0.01 * t, 0.4]),
+                 np.array([0.1 * t, -0.05]), imu, alpha, alpha + 0.001, k % 3, 1e-5 * k, 2e-5)
+        if truth and k % MOCAP_EVERY == 0:
+            tel.truth(truth_of(kin, t), t)
+    if close:
+        tel.close()
+    return tel
+
+
+def chunks(path: Path) -> list:
+    return RrdReader(path).store().stream().to_chunks()
+
+
+def rows_by_entity(path: Path) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for c in chunks(path):
+        if not c.is_static:
+            out[c.entity_path] = out.get(c.entity_path, 0) + c.num_rows
+    return out
+
+
+def column(path: Path, entity: str, component: str) -> tuple[np.ndarray, list]:
+    """Times [s] and values of one component of one entity, in time order."""
+    ts: list[float] = []
+    vals: list = []
+    for c in chunks(path):
+        if c.entity_path != entity or c.is_static:
+            continue
+        rb = c.to_record_batch()
+        ts += [v / 1e9 for v in rb.column("time").cast("int64").to_pylist()]
+        vals += rb.column(component).to_pylist()
+    order = np.argsort(ts, kind="stable")
+    return np.asarray(ts)[order], [vals[i] for i in order]
+
+
+@pytest.fixture(scope="module")
+def recorded(kin, tmp_path_factory):
+    """A 3000-tick session (3 s), closed."""
+    tmp = tmp_path_factory.mktemp("tel")
+    tel = session(kin, tmp, 3000)
+    return tel
+
+
+def test_rrd_exists_and_rerun_verifies_it(recorded):
+    assert recorded.path.name == "recording.rrd" and recorded.path.stat().st_size > 10_000
+    exe = shutil.which("rerun", path=str(Path(sys.executable).parent))
+    if exe is None:
+        pytest.skip("the rerun CLI is not installed next to python")
+    out = subprocess.run([exe, "rrd", "verify", str(recorded.path)], capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_every_recorded_entity_is_documented_and_every_documented_one_recorded(recorded):
+    srcs = "|".join((*ESTS, "truth"))
+    pats = {path: re.compile("^/" + path.replace("<est>", f"({'|'.join(ESTS)})")
+                             .replace("<src>", f"({srcs})").replace("<i>", r"\d+") + "$")
+            for path, *_ in ENTITY_TREE}
+    entities = {c.entity_path for c in chunks(recorded.path) if c.entity_path != "/__properties"}
+    undocumented = [e for e in entities if not any(p.match(e) for p in pats.values())]
+    assert not undocumented
+    missing = [path for path, p in pats.items() if not any(p.match(e) for e in entities)]
+    assert not missing
+    doc = (ROOT / "docs" / "telemetry.md").read_text()
+    assert all(f"`{path}`" in doc for path, *_ in ENTITY_TREE)
+
+
+def test_blueprint_is_in_the_recording(recorded):
+    kinds = [s.kind for s in RrdReader(recorded.path).blueprints()]
+    assert kinds == ["blueprint"]
+
+
+def test_scalars_are_batched_one_chunk_per_entity_per_batch(recorded):
+    per_entity: dict[str, list[int]] = {}
+    for c in chunks(recorded.path):
+        if c.entity_path == "/health/qp_status" and not c.is_static:
+            per_entity.setdefault(c.entity_path, []).append(c.num_rows)
+    rows = per_entity["/health/qp_status"]
+    assert sum(rows) == 3000
+    assert rows == [100] * 30  # one send per batch of batch_ticks, nothing per tick
+    # Sends: every batch sends each entity once (IMU entities of 3 IMUs, etc.), not per tick.
+    assert recorded.sends < 3000 / 100 * 40
+
+
+def test_no_rr_log_per_tick(kin, tmp_path, monkeypatch):
+    tel = Telemetry(tmp_path / "run", kin, ESTS)
+    calls = []
+    monkeypatch.setattr(tel.stream, "log", lambda *a, **k: calls.append(a))
+    sends = []
+    orig = tel.stream.send_columns
+    monkeypatch.setattr(tel.stream, "send_columns",
+                        lambda *a, **k: (sends.append(a[0]), orig(*a, **k)))
+    qs = {e: np.zeros(6) for e in ESTS}
+    for k in range(250):
+        tel.tick(k / RATE, qs, qs["paper"], None, None, (), np.zeros(6), np.zeros(6), 0, 0.0,
+                 0.0)
+    assert calls == []
+    n_first = len(sends)
+    assert n_first == 2 * len(set(sends))  # two batches, each entity once per batch
+    tel.close()
+    assert len(sends) == 3 * len(set(sends))  # close() sent the partial third batch
+
+
+def test_shapes_are_at_most_shape_hz(recorded):
+    for src in (*ESTS, "truth"):
+        t, _ = column(recorded.path, f"/world/robot/{src}", "Points3D:positions")
+        assert len(t) >= 0.9 * 3.0 * 50.0
+        assert np.diff(t).min() >= 1.0 / 50.0 - 1e-6
+    # The per-tick scalars are at the tick rate.
+    t, _ = column(recorded.path, "/motors", "Scalars:scalars")
+    assert np.allclose(np.diff(t), 1e-3)
+
+
+def test_shape_rate_follows_shape_hz(kin, tmp_path):
+    tel = session(kin, tmp_path, 1000, shape_hz=20.0, truth=False)
+    t, _ = column(tel.path, "/world/robot/paper", "Points3D:positions")
+    assert 19 <= len(t) <= 21 and np.diff(t).min() >= 0.05 - 1e-6
+
+
+def test_close_twice_keeps_a_partial_batch(kin, tmp_path):
+    tel = session(kin, tmp_path, 250, t0=0.0)  # 2 full batches + 50 ticks
+    tel.close()  # second close: no error, nothing lost
+    rows = rows_by_entity(tel.path)
+    assert rows["/health/qp_status"] == 250
+    t, vals = column(tel.path, "/health/time_s", "Scalars:scalars")
+    assert t[-1] == pytest.approx(0.249)
+    assert vals[-1][0] == pytest.approx(1e-5 * 249)  # qp_solve_s of the last tick
+    assert rows["/imu/2/acc"] == 250
+    with pytest.raises(DataError, match="after close"):
+        tel.tick(1.0, {e: np.zeros(6) for e in ESTS}, np.zeros(6), None, None, (),
+                 np.zeros(6), np.zeros(6), 0, 0.0, 0.0)
+    exe = shutil.which("rerun", path=str(Path(sys.executable).parent))
+    if exe is not None:
+        out = subprocess.run([exe, "rrd", "verify", str(tel.path)], capture_output=True,
+                             timeout=120)
+        assert out.returncode == 0
+
+
+def test_close_without_a_full_batch_keeps_everything(kin, tmp_path):
+    tel = session(kin, tmp_path, 37, t0=0.0)
+    rows = rows_by_entity(tel.path)
+    assert rows["/control/q_cmd"] == 37 and rows["/errors/tip_mm/paper"] == 10
+    assert rows["/world/robot/paper"] == 2  # t = 0 and t = 0.02
+
+
+def test_recorded_values(recorded, kin):
+    path = recorded.path
+    # Tip error per estimator in mm, against the truth at the same sample.
+    t, vals = column(path, "/errors/tip_mm/tendon", "Scalars:scalars")
+    for i in (0, 100, len(t) - 1):
+        gt = truth_of(kin, t[i])
+        p, _ = kin.tip(q_of(t[i], 0))
+        assert vals[i][0] == pytest.approx(1e3 * np.linalg.norm(p - gt.tip.position), abs=1e-9)
+    # Truth roll/pitch in degrees, as Kinematics.f_rp defines them.
+    t, vals = column(path, "/attitude/pitch_deg/truth", "Scalars:scalars")
+    rp = np.asarray(kin.f_rp(q_of(t[50], 0) * 1.05)[0]).ravel()
+    assert vals[50][0] == pytest.approx(math.degrees(rp[1]), abs=1e-7)
+    # Reference roll in degrees at tick rate.
+    t, vals = column(path, "/attitude/roll_deg/reference", "Scalars:scalars")
+    assert vals[10][0] == pytest.approx(math.degrees(0.1 * t[10]))
+    # Motors: command and measured interleaved per motor.
+    t, vals = column(path, "/motors", "Scalars:scalars")
+    alpha = kin.motor_matrix @ q_of(t[7], 2)
+    assert np.allclose(vals[7][0::2], alpha) and np.allclose(vals[7][1::2], alpha + 0.001)
+    # Raw IMU: both timelines, the sample's own clock 10 s ahead here.
+    for c in chunks(path):
+        if c.entity_path == "/imu/1/acc" and not c.is_static:
+            rb = c.to_record_batch()
+            dt = (np.asarray(rb.column("imu_time").cast("int64")) -
+                  np.asarray(rb.column("time").cast("int64")))
+            assert np.allclose(dt, 10e9, atol=1e3)
+            assert rb.column("Scalars:scalars")[0].as_py() == [0.0, 0.1, 9.81]
+            break
+    else:
+        pytest.fail("no /imu/1/acc data")
+    # Tracking error against the reference.
+    t, vals = column(path, "/errors/tracking_mm", "Scalars:scalars")
+    gt = truth_of(kin, t[3])
+    ref = np.array([0.05, 0.01 * t[3], 0.4])
+    assert vals[3][0] == pytest.approx(1e3 * np.linalg.norm(ref - gt.tip.position), abs=1e-6)
+
+
+def test_estimated_shape_is_the_kinematics(recorded, kin):
+    t, strips = column(recorded.path, "/world/robot/fused", "LineStrips3D:strips")
+    _, centers = column(recorded.path, "/world/robot/fused", "Boxes3D:centers")
+    i = 20
+    q = q_of(t[i], 2)
+    backbone = np.asarray(strips[i][0])
+    assert np.allclose(backbone, kin.backbone(q, T.BACKBONE_POINTS_PER_SECTION), atol=1e-6)
+    assert np.allclose(np.asarray(centers[i]), kin.disk_frames(q)[0], atol=1e-6)
+    trail = np.asarray(strips[i][1])
+    assert np.allclose(trail[-1], kin.tip(q)[0], atol=1e-6)  # the trail ends at the tip
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_shape_function_against_kinematics(kin, seed):
+    rng = np.random.default_rng(seed)
+    f = shape_function(kin, 7)
+    for q in (np.zeros(6), 1e-5 * rng.standard_normal(6), rng.uniform(-1.2, 1.2, 6)):
+        b, c, qd, p, rp = (np.asarray(v) for v in f(q))
+        assert np.allclose(b.T, kin.backbone(q, 7), atol=1e-12)
+        pd, rd = kin.disk_frames(q)
+        assert np.allclose(c.T, pd, atol=1e-12)
+        assert np.allclose(np.linalg.norm(qd, axis=0), 1.0)
+        assert np.allclose(Rotation.from_quat(qd.T).as_matrix(), rd, atol=1e-9)
+        assert np.allclose(p.ravel(), kin.tip(q)[0], atol=1e-12)
+        assert np.allclose(rp.ravel(), np.asarray(kin.f_rp(q)[0]).ravel(), atol=1e-12)
+
+
+def test_truth_with_wrong_disk_count_is_rejected_and_counted(kin, tmp_path):
+    tel = Telemetry(tmp_path / "run", kin, ESTS)
+    gt = truth_of(kin, 0.0)
+    tel.truth(GroundTruth(0.0, gt.tip, gt.disks[:3]), 0.0)
+    tel.close()
+    assert tel.truth_rejected == 1 and tel.truths == 1
+
+
+def test_bad_configuration_is_refused(kin, tmp_path):
+    with pytest.raises(ConfigError, match="estimators"):
+        Telemetry(tmp_path / "a", kin, ("paper", "truth"))
+    with pytest.raises(ConfigError, match="estimators"):
+        Telemetry(tmp_path / "b", kin, ("a/b",))
+    with pytest.raises(ConfigError, match="batch_ticks"):
+        Telemetry(tmp_path / "c", kin, ESTS, batch_ticks=0)
+    with pytest.raises(ConfigError, match="shape_hz"):
+        Telemetry(tmp_path / "d", kin, ESTS, shape_hz=0.0)
+    with pytest.raises(ConfigError, match="spawn/connect"):
+        Telemetry(tmp_path / "e", kin, ESTS, spawn=True, connect="9876")
+    tel = Telemetry(tmp_path / "f", kin, ESTS)
+    with pytest.raises(DataError, match="fused"):
+        tel.tick(0.0, {"tendon": np.zeros(6), "paper": np.zeros(6)}, np.zeros(6), None, None,
+                 (), np.zeros(6), np.zeros(6), 0, 0.0, 0.0)
+    tel.close()
+
+
+@pytest.mark.parametrize("url", ["rerun+http://127.0.0.1:9876/proxy",
+                                 "rerun+http://localhost:9000/proxy", "rerun://[::1]:9876/proxy"])
+def test_loopback_urls_are_accepted(url):
+    assert loopback_url(url) == url
+
+
+def test_default_and_port_forms():
+    assert loopback_url("") == "rerun+http://127.0.0.1:9876/proxy"
+    assert loopback_url("9000") == "rerun+http://127.0.0.1:9000/proxy"
+
+
+@pytest.mark.parametrize("url", ["rerun+http://0.0.0.0:9876/proxy",
+                                 "rerun+http://192.168.1.20:9876/proxy",
+                                 "rerun+http://example.com:9876/proxy",
+                                 "http://127.0.0.1:9876/proxy", "rerun+http://127.0.0.1:9876/x",
+                                 "rerun+http://127.0.0.1/proxy", "70000"])
+def test_non_loopback_or_malformed_urls_are_refused(url):
+    with pytest.raises(ConfigError, match="connect"):
+        loopback_url(url)
+
+
+def test_spawned_viewer_binds_loopback_only():
+    exe = shutil.which("rerun", path=str(Path(sys.executable).parent))
+    if exe is None:
+        pytest.skip("the rerun CLI is not installed next to python")
+    cmd = T.viewer_command(9123)
+    i = cmd.index("--bind")
+    assert cmd[i + 1] == "127.0.0.1" and cmd[cmd.index("--port") + 1] == "9123"
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_connect_without_a_viewer_fails_fast(kin, tmp_path):
+    with pytest.raises(LinkError, match="no rerun viewer"):
+        Telemetry(tmp_path / "run", kin, ESTS, connect=str(_free_port()))
+
+
+def test_connect_streams_to_a_local_server_and_still_writes_the_file(kin, tmp_path):
+    exe = shutil.which("rerun", path=str(Path(sys.executable).parent))
+    if exe is None:
+        pytest.skip("the rerun CLI is not installed next to python")
+    port = _free_port()
+    server = subprocess.Popen([exe, "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              env={"RERUN_APP_ONLY": "true", "PATH": ""})
+    try:
+        for _ in range(200):
+            if T._port_open(port):
+                break
+            if server.poll() is not None:
+                pytest.skip("the rerun gRPC server did not start here")
+            import time
+
+            time.sleep(0.05)
+        tel = session(kin, tmp_path, 300, connect=str(port))
+        assert tel.url == f"rerun+http://127.0.0.1:{port}/proxy"
+        assert tel.link_error == ""
+        assert rows_by_entity(tel.path)["/control/q_cmd"] == 300
+    finally:
+        server.terminate()
+        server.wait(timeout=10)
+
+
+def test_static_styling_is_logged_once(kin, tmp_path):
+    tel = Telemetry(tmp_path / "run", kin, ESTS)
+    tel.close()
+    statics = [c.entity_path for c in chunks(tel.path) if c.is_static]
+    assert "/world" in statics and "/world/robot" in statics
+    assert "/errors/tip_mm/paper" in statics  # series name and colour
+    temporal = [c.entity_path for c in chunks(tel.path) if not c.is_static]
+    assert temporal == []  # no tick, no temporal data
+
+
+def test_recording_stream_is_not_the_global_one(kin, tmp_path):
+    tel = Telemetry(tmp_path / "run", kin, ESTS)
+    assert rr.get_global_data_recording() is not tel.stream
+    tel.close()
+
+
+def test_inputs_are_copied_not_referenced(kin, tmp_path):
+    tel = Telemetry(tmp_path / "run", kin, ESTS)
+    qa = {e: q_of(0.3, j) for j, e in enumerate(ESTS)}
+    expected = qa["paper"].copy()
+    q_cmd = np.full(6, 0.1)
+    tel.tick(0.0, qa, q_cmd, None, None, (), np.zeros(6), np.zeros(6), 0, 0.0, 0.0)
+    for v in qa.values():
+        v[:] = 0.0  # the caller reuses its buffers
+    q_cmd[:] = 0.0
+    gt = truth_of(kin, 0.3)
+    tel.truth(gt, 0.0)
+    tel.close()
+    _, err = column(tel.path, "/errors/tip_mm/paper", "Scalars:scalars")
+    p, _ = kin.tip(expected)
+    assert err[0][0] == pytest.approx(1e3 * np.linalg.norm(p - gt.tip.position))
+    _, qc = column(tel.path, "/control/q_cmd", "Scalars:scalars")
+    assert qc[0] == [0.1] * 6
