@@ -21,8 +21,8 @@ settle_s = 0.0                   # extra hold after calibration [s]
 [ik]                             # see controller.ik
 position_weight = 1000.0         # [1/m]
 attitude_weight = 0.0            # [1/rad]; attitude references use 100 when 0
-position_gain = 50.0             # closed-loop gain K [1/s]
-attitude_gain = 50.0             # [1/s]
+position_gain = 20.0             # closed-loop gain K [1/s]
+attitude_gain = 20.0             # [1/s]
 posture_weight = 0.1             # [1/rad] pull toward the straight pose (redundancy)
 posture_gain = 1.0               # [1/s]
 damping = 1e-4                   # lambda on |dq|^2
@@ -31,6 +31,7 @@ q_rate_max = 2.0                 # [rad/s] per bending-vector entry
 
 [smoothing]
 enabled = true                   # ruckig on the motor commands (limits from robot.toml)
+gain = 20.0                      # [1/s] position correction of the velocity interface
 
 [reference]                      # see trajectories.config (type = circle | spiral | ...)
 
@@ -100,8 +101,8 @@ class IkConfig:
 
     position_weight: float = 1000.0
     attitude_weight: float = 0.0
-    position_gain: float = 50.0
-    attitude_gain: float = 50.0
+    position_gain: float = 20.0
+    attitude_gain: float = 20.0
     posture_weight: float = 0.1
     posture_gain: float = 1.0
     damping: float = 1e-4
@@ -143,6 +144,7 @@ class Experiment:
         controller: Loop settings.
         ik: IK settings.
         smoothing: Whether ruckig smooths the motor commands.
+        smoothing_gain: Position-correction gain of the smoother [1/s].
         reference: The raw ``[reference]`` table (parsed by trajectories.config).
         payload_kg: Tip payload [kg].
         pushes: Scheduled pushes.
@@ -161,6 +163,7 @@ class Experiment:
     controller: ControllerConfig
     ik: IkConfig
     smoothing: bool
+    smoothing_gain: float
     reference: dict[str, Any]
     payload_kg: float
     pushes: tuple[Push, ...] = ()
@@ -287,6 +290,7 @@ def experiment_from_dict(raw: dict[str, Any], source: str, default_name: str = "
 
     s = root.sub("smoothing")
     smoothing = s.boolean("enabled", True)
+    smoothing_gain = s.number("gain", 20.0, lo=0.0, hi=1000.0, lo_open=True)
     s.finish()
 
     reference = root.sub("reference", required=True).data
@@ -329,6 +333,7 @@ def experiment_from_dict(raw: dict[str, Any], source: str, default_name: str = "
         controller=controller,
         ik=ik,
         smoothing=smoothing,
+        smoothing_gain=smoothing_gain,
         reference=dict(reference),
         payload_kg=payload,
         pushes=tuple(pushes),

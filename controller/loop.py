@@ -165,7 +165,7 @@ class ControlLoop:
         n_m = self.desc.n_motors
         self.smoother = (
             MotorSmoother(n_m, self.dt, [mot.max_velocity] * n_m, [mot.max_acceleration] * n_m,
-                          [mot.max_jerk] * n_m)
+                          [mot.max_jerk] * n_m, gain=exp.smoothing_gain)
             if exp.smoothing else None
         )
         self.feedback = exp.controller.feedback
