@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import math
+import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -345,24 +348,22 @@ def test_connect_streams_to_a_local_server_and_still_writes_the_file(kin, tmp_pa
     if exe is None:
         pytest.skip("the rerun CLI is not installed next to python")
     port = _free_port()
+    # Its own process group: .venv/bin/rerun is a wrapper that runs the real binary as a child.
     server = subprocess.Popen([exe, "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                              env={"RERUN_APP_ONLY": "true", "PATH": ""})
+                              env={"RERUN_APP_ONLY": "true", "PATH": ""}, start_new_session=True)
     try:
-        for _ in range(200):
-            if T._port_open(port):
-                break
-            if server.poll() is not None:
+        deadline = time.monotonic() + 20.0
+        while not T._port_open(port):
+            if server.poll() is not None or time.monotonic() > deadline:
                 pytest.skip("the rerun gRPC server did not start here")
-            import time
-
             time.sleep(0.05)
         tel = session(kin, tmp_path, 300, connect=str(port))
         assert tel.url == f"rerun+http://127.0.0.1:{port}/proxy"
         assert tel.link_error == ""
         assert rows_by_entity(tel.path)["/control/q_cmd"] == 300
     finally:
-        server.terminate()
+        os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=10)
 
 
