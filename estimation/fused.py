@@ -59,6 +59,7 @@ import dataclasses
 import hashlib
 import math
 import os
+import shutil
 import subprocess
 import tempfile
 from dataclasses import asdict, dataclass, fields
@@ -114,7 +115,7 @@ class FusedParams:
     sigma_tendon_prior: float = 0.3
     huber_k: float = 3.37
     sigma_acc_norm: float = 0.3
-    sigma_q0: float = 0.02
+    sigma_q0: float = 2.0e-3
     sigma_qdot0: float = 0.01
     sigma_qddot0: float = 0.1
     sigma_bias0: float = 2.0e-3
@@ -312,7 +313,8 @@ def measurement_model(kin: Kinematics) -> ca.Function:
         kin: The kinematics.
 
     Returns:
-        ``h(x (9n), D (3 x 3n)) -> (h (6n), H (6n x 9n))`` with, per IMU i,
+        ``h(x (9n), D (3 x 3n), g_base (3)) -> (h (6n), H (6n x 9n))`` with,
+        per IMU i,
         rows 6i..6i+2 the gyro [rad/s] and 6i+3..6i+5 the accelerometer
         (specific force) [m/s^2], both in the IMU frame.
     """
@@ -321,9 +323,10 @@ def measurement_model(kin: Kinematics) -> ca.Function:
     nq = 2 * n
     x = ca.SX.sym("x", 9 * n)
     mount = ca.SX.sym("D", 3, 3 * n)
+    g_base = ca.SX.sym("g", 3)
     q, qd, qdd, b = x[:nq], x[nq : 2 * nq], x[2 * nq : 3 * nq], x[3 * nq :]
     omega = ca.SX.zeros(3)
-    gamma: Any = -ca.DM(desc.gravity_in_base)
+    gamma: Any = -g_base
     rot = ca.SX.eye(3)
     pos = ca.SX.zeros(3)
     h_static, h_motion = [], []
@@ -346,8 +349,8 @@ def measurement_model(kin: Kinematics) -> ca.Function:
     hs = ca.vertcat(*h_static)
     hm = ca.vertcat(*h_motion)
     jac = ca.jacobian(hs, x) + ca.horzcat(ca.SX(6 * n, nq), ca.jacobian(hm, x[nq:]))
-    return ca.Function("fused_h", [x, mount], [hs + hm, jac], ["x", "D"], ["h", "H"],
-                       {"cse": True})
+    return ca.Function("fused_h", [x, mount, g_base], [hs + hm, jac], ["x", "D", "g"],
+                       ["h", "H"], {"cse": True})
 
 
 def _sym_p(p_vec: ca.SX, nx: int) -> list[list[Any]]:
@@ -504,20 +507,22 @@ def build_step(kin: Kinematics) -> ca.Function:
 
     It is composed of small SX functions (screening, prediction, the
     measurement model, one block update per sensor, the prior), which keeps the
-    generated C quick to compile. The noise model is a runtime input, so one
-    compiled function serves every :class:`FusedParams`.
+    generated C quick to compile. The noise model and gravity are runtime
+    inputs, so one compiled function serves every :class:`FusedParams` and
+    mounting of a robot.
 
     Args:
         kin: The kinematics.
 
     Returns:
-        ``step(x, P_triu, y, valid, dt, alpha, D, alpha0, k_prior, theta) ->
+        ``step(x, P_triu, y, valid, dt, alpha, D, alpha0, k_prior, theta, g) ->
         (x', P_triu', diag)`` with y (6 x n) each IMU's (gyro [rad/s], acc
         [m/s^2]), valid (n) the caller's flags, dt [s], alpha and alpha0 the
         motor angles and their straight-pose values [rad], D the mountings
         (3 x 3n), k_prior the q entry the prior updates, theta the parameters
-        in the order of ``_THETA``. diag holds (rejected samples, used
-        samples, alpha usable, accelerometer noise inflation per IMU).
+        in the order of ``_THETA``, g gravity in the base frame [m/s^2]. diag
+        holds (rejected samples, used samples, alpha usable, accelerometer
+        noise inflation per IMU).
     """
     desc = kin.desc
     n = desc.n_sections
@@ -533,6 +538,7 @@ def build_step(kin: Kinematics) -> ca.Function:
     alpha0 = ca.MX.sym("alpha0", desc.n_motors)
     k_prior = ca.MX.sym("k_prior")
     theta = ca.MX.sym("theta", len(_THETA))
+    g_base = ca.MX.sym("g", 3)
     th = {name: theta[i] for i, name in enumerate(_THETA)}
 
     screen = _inputs_fn(desc, np.asarray(np.linalg.pinv(kin.motor_matrix), float))
@@ -541,7 +547,7 @@ def build_step(kin: Kinematics) -> ca.Function:
     x_pred, p_pred = _predict_fn(nq, nx)(x_in, p_in, dt, th["sigma_jerk"],
                                          th["sigma_bias_walk"])
     model = measurement_model(kin)
-    h, jac = model(x_pred, mount)
+    h, jac = model(x_pred, mount, g_base)
     h_sp = model.sparsity_out(1)
     x, p = x_pred, p_pred
     for i in range(n):
@@ -562,9 +568,9 @@ def build_step(kin: Kinematics) -> ca.Function:
     diag = ca.vertcat(n_rej, n_used, a_ok, *infl)
     return ca.Function(
         "fused_step",
-        [x_in, p_in, y_in, valid, dt, alpha, mount, alpha0, k_prior, theta],
+        [x_in, p_in, y_in, valid, dt, alpha, mount, alpha0, k_prior, theta, g_base],
         [x_out, p_out, diag],
-        ["x", "P", "y", "valid", "dt", "alpha", "D", "alpha0", "k_prior", "theta"],
+        ["x", "P", "y", "valid", "dt", "alpha", "D", "alpha0", "k_prior", "theta", "g"],
         ["x_next", "P_next", "diag"],
     )
 
@@ -578,15 +584,21 @@ _CACHE: dict[tuple[str, str], tuple[ca.Function, str]] = {}
 
 
 def cache_dir() -> Path:
-    """Where compiled updates are kept: ``$TDCR_CACHE_DIR`` or ``~/.cache/tdcr``."""
+    """Where compiled updates are kept (as :mod:`estimation.imu_ekf` does).
+
+    ``$TDCR_CACHE_DIR``, else ``$XDG_CACHE_HOME/tdcr/casadi`` or ``~/.cache/tdcr/casadi``.
+    """
     env = os.environ.get("TDCR_CACHE_DIR")
-    return Path(env) if env else Path.home() / ".cache" / "tdcr"
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "tdcr" / "casadi"
 
 
 def _step_key(kin: Kinematics) -> str:
     """Hash of everything the compiled update depends on."""
     h = hashlib.sha256()
-    h.update(repr(dataclasses.replace(kin.desc, source="")).encode())
+    h.update(repr(dataclasses.replace(kin.desc, source="", mounting="")).encode())
     h.update(np.ascontiguousarray(kin.motor_matrix).tobytes())
     h.update(str(ca.CasadiMeta.version()).encode())
     h.update(" ".join(CFLAGS).encode())
@@ -594,7 +606,11 @@ def _step_key(kin: Kinematics) -> str:
     return h.hexdigest()[:20]
 
 
-def _compile(fun: ca.Function, target: Path) -> None:
+def _compiler() -> str | None:
+    return shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+
+
+def _compile(fun: ca.Function, target: Path, cc: str) -> None:
     """Generate C for ``fun``, compile it to the shared library ``target``."""
     target.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
@@ -602,7 +618,6 @@ def _compile(fun: ca.Function, target: Path) -> None:
         cg.add(fun)
         cg.generate(tmp + os.sep)
         lib = Path(tmp) / "step.so"
-        cc = os.environ.get("CC", "gcc")
         subprocess.run(
             [cc, *CFLAGS, "-fPIC", "-shared", str(Path(tmp) / f"{fun.name()}.c"), "-o", str(lib)],
             check=True, capture_output=True, text=True, timeout=600,
@@ -613,10 +628,15 @@ def _compile(fun: ca.Function, target: Path) -> None:
 def load_step(kin: Kinematics, backend: str = "auto") -> tuple[ca.Function, str]:
     """The update function, compiled C if possible (cached on disk), else CasADi's VM.
 
+    The library is named after a hash of the robot's geometry, this module's
+    source, the CasADi version and :data:`CFLAGS`, so it is built once (the
+    only file I/O, at construction) and rebuilt when any of them changes.
+
     Args:
         kin: The kinematics.
         backend: ``c`` (compiled, or raise), ``vm`` (CasADi's SX virtual
-            machine, ~5x slower) or ``auto`` (C, falling back to the VM).
+            machine, about 5x slower) or ``auto`` (C, falling back to the VM
+            without a compiler, on a build failure or with ``TDCR_NO_NATIVE=1``).
 
     Returns:
         (function, backend used: ``c`` or ``vm``).
@@ -627,22 +647,27 @@ def load_step(kin: Kinematics, backend: str = "auto") -> tuple[ca.Function, str]
     """
     if backend not in BACKENDS:
         raise ConfigError("FusedEstimator", "backend", backend, " | ".join(BACKENDS))
+    if backend == "auto" and os.environ.get("TDCR_NO_NATIVE") == "1":
+        backend = "vm"
     key = _step_key(kin)
     if (key, backend) in _CACHE:
         return _CACHE[(key, backend)]
     out: tuple[ca.Function, str] | None = None
     if backend in ("auto", "c"):
         so = cache_dir() / f"fused_step_{key}.so"
+        cc = _compiler()
         try:
+            if cc is None:
+                raise OSError("no C compiler (cc or gcc) on PATH; set CC")
             if not so.exists():
-                _compile(build_step(kin), so)
+                _compile(build_step(kin), so, cc)
             out = (ca.external("fused_step", str(so)), "c")
         except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
             if backend == "c":
                 detail = getattr(exc, "stderr", "") or str(exc)
                 raise SolverError(
                     f"fused estimator: cannot build the compiled update in {so.parent}"
-                    f" with {os.environ.get('CC', 'gcc')} {' '.join(CFLAGS)}: {detail[-400:]}"
+                    f" with {cc} {' '.join(CFLAGS)}: {detail[-400:]}"
                 ) from None
     if out is None:
         out = (build_step(kin), "vm")
@@ -729,6 +754,7 @@ class FusedEstimator:
         self._dt, self._alpha, self._mount, self._alpha0 = a[4], a[5], a[6], a[7]
         self._k_prior = a[8]
         a[9][:] = [getattr(self.params, name) for name in _THETA]
+        a[10][:] = desc.gravity_in_base
         self._x_next, self._p_next, self._diag = r[0], r[1], r[2]
         self._y_rows = self._y.reshape(n, 6)  # (6, n) column-major = (n, 6) row-major
         self._eval = self._fn._eval
