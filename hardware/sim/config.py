@@ -24,6 +24,9 @@ from hardware.sim.mocap import MocapParams, mocap_params_from_table
 #: The plant configuration shipped with tdcr.
 DEFAULT_SIM = Path(__file__).resolve().parents[2] / "config" / "sim.toml"
 
+#: How tendon friction is computed (see :class:`TendonSim`).
+FRICTION_MODELS = ("elastoplastic", "frictionloss")
+
 #: IMU mounting keys, one per possible section (the description allows 1 to 5).
 MAX_IMUS = 5
 
@@ -79,8 +82,17 @@ class TendonSim:
             motors at zero [N].
         max_tension: Largest tension a motor can hold (stall torque / spool
             radius) [N].
-        frictionloss: Dry friction of each tendon in the disk holes
-            (MuJoCo tendon frictionloss) [N].
+        frictionloss: Dry friction of each tendon in the disk holes: the most
+            friction can add to or take from its tension [N].
+        friction_model: ``elastoplastic`` (default): a stick-slip (Dahl-type)
+            element per tendon (see :mod:`hardware.sim.motors`), with stick
+            stiffness equal to the tendon's own; or ``frictionloss``: MuJoCo's
+            tendon frictionloss. The latter is a soft constraint: held under a
+            load below the friction it creeps back to the frictionless pose
+            (a motor command approached from above and from below settles
+            0.3 um apart after 1.5 s, against 1.7 mm with the elasto-plastic
+            element), and it costs about 50 us per step while the robot
+            moves, half the 1 kHz budget.
         damping: Cable damping while taut [N s/m].
     """
 
@@ -89,7 +101,8 @@ class TendonSim:
     pretension: float = 15.0
     max_tension: float = 100.0
     frictionloss: float = 1.0
-    damping: float = 5.0
+    friction_model: str = "elastoplastic"
+    damping: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -214,6 +227,8 @@ def sim_config_from_dict(data: dict[str, Any], source: str = "<memory>") -> SimC
         pretension=t.number("pretension", d_t.pretension, lo=0.0, hi=1e4),
         max_tension=t.number("max_tension", d_t.max_tension, lo=0.0, hi=1e5, lo_open=True),
         frictionloss=t.number("frictionloss", d_t.frictionloss, lo=0.0, hi=1e3),
+        friction_model=t.string("friction_model", d_t.friction_model,
+                                choices=FRICTION_MODELS),
         damping=t.number("damping", d_t.damping, lo=0.0, hi=1e5),
     )
     if tendons.pretension >= tendons.max_tension:

@@ -27,12 +27,18 @@ The robot adds:
   chain would shorten every tendon by ``ds d^2/8``, three times too much, and
   the tendons of a push-pull pair would go slack together at large bends.)
 - Actuation: one tension-only position actuator per tendon: force
-  ``k (ctrl - length) - c length_dot`` clipped to ``[-max_tension, 0]``, so
+  ``kp (ctrl - length) - c length_dot`` clipped to ``[-max_tension, 0]``, so
   the actuator *is* the elastic cable, of stiffness ``k = EA / l`` (l its
-  free length from spool to anchor), and ``ctrl`` is its rest length. Slack
-  (length < ctrl) gives zero force. The motor model (:mod:`hardware.sim.motors`)
-  sets ``ctrl = rest_ctrl + W @ spool_angle``: a push-pull motor at alpha > 0
-  shortens tendon k by rho alpha and releases tendon k + n/2 by as much.
+  free length from spool to anchor), plus the stick element of its friction
+  (``kp = k + sigma``). Slack (length < ctrl) gives zero force. The drive
+  (:mod:`hardware.sim.motors`) sets ``ctrl`` from the cable rest length
+  ``rest_ctrl + W @ spool_angle`` (a push-pull motor at alpha > 0 shortens
+  tendon k by rho alpha and releases tendon k + n/2 by as much) and the
+  friction anchor.
+- Friction: either MuJoCo's tendon ``frictionloss`` (exact Coulomb stick,
+  solved as constraints, slow) or, by default, an elasto-plastic friction
+  element per tendon that the plant adds to the cable force (see
+  :mod:`hardware.sim.plant`).
 - IMU sites (gyro and accelerometer sensors) on each end disk, rotated by the
   configured misalignment; a payload body at the tip; gravity along the
   mounting's direction. The world frame *is* the robot base frame, so every
@@ -194,9 +200,12 @@ class PlantModel:
             all IMUs follow as (n, 3), then the accelerometers as (n, 3).
         acc_adr: Index in ``sensordata`` of the first accelerometer value.
         payload_body: Body id of the payload.
-        tendon_stiffness: Stiffness of each tendon [N/m].
-        rest_ctrl: Actuator ctrl (cable rest length) with every motor at zero,
-            the pretension applied [m].
+        tendon_stiffness: Cable stiffness k of each tendon [N/m].
+        stick_stiffness: Stiffness sigma of each tendon's friction stick
+            element [N/m] (0 without elasto-plastic friction); the actuator's
+            gain is k + sigma (see :mod:`hardware.sim.motors`).
+        rest_ctrl: Cable rest length with every motor at zero, the
+            pretension applied [m].
         winding: W (n_tendons x n_motors): ctrl = rest_ctrl + W @ spool [m/rad].
         first_mode: First bending frequency of the bare backbone [rad/s].
     """
@@ -211,6 +220,7 @@ class PlantModel:
     acc_adr: int
     payload_body: int
     tendon_stiffness: Array
+    stick_stiffness: Array
     rest_ctrl: Array
     winding: Array
     first_mode: float
@@ -351,17 +361,20 @@ def robot_mjcf(desc: RobotDescription, cfg: SimConfig) -> tuple[str, list[float]
     lines.append("</worldbody>")
 
     tc = cfg.tendons
+    fl = tc.frictionloss if tc.friction_model == "frictionloss" else 0.0
     lines.append("<tendon>")
     for s, k in tendons:
         sites = "".join(f'<site site="{p}"/>' for p in paths[(s, k)])
-        lines.append(f'<spatial name="t{s}_{k}" frictionloss="{_f(tc.frictionloss)}" '
+        lines.append(f'<spatial name="t{s}_{k}" frictionloss="{_f(fl)}" '
                      f'width="0.0006">{sites}</spatial>')
     lines.append("</tendon>")
     free = [sum(sec.length for sec in secs[: s + 1]) + tc.lead_length for s, _ in tendons]
+    stick = 1.0 if tc.friction_model == "elastoplastic" and tc.frictionloss > 0.0 else 0.0
     lines.append("<actuator>")
     for (s, k), length in zip(tendons, free, strict=True):
+        kp = tc.axial_stiffness / length * (1.0 + stick)  # cable + friction stick element
         lines.append(
-            f'<position name="a{s}_{k}" tendon="t{s}_{k}" kp="{_f(tc.axial_stiffness / length)}" '
+            f'<position name="a{s}_{k}" tendon="t{s}_{k}" kp="{_f(kp)}" '
             f'kv="{_f(tc.damping)}" forcerange="{_f(-tc.max_tension)} 0"/>'
         )
     lines.append("</actuator>")
@@ -415,15 +428,21 @@ def build_robot(desc: RobotDescription, cfg: SimConfig) -> PlantModel:
 
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
-    stiffness = np.array(model.actuator_gainprm[:, 0])
-    rest = np.array(data.ten_length) - cfg.tendons.pretension / stiffness
+    tc = cfg.tendons
+    stiffness = tc.axial_stiffness / np.array(free)
+    elasto = tc.friction_model == "elastoplastic" and tc.frictionloss > 0.0
+    stick = stiffness.copy() if elasto else np.zeros_like(stiffness)
+    model.actuator_gainprm[:, 0] = stiffness + stick  # exact (the MJCF rounds to 10 digits)
+    model.actuator_biasprm[:, 1] = -(stiffness + stick)
+    rest = np.array(data.ten_length) - tc.pretension / stiffness
     names = tuple(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_TENDON, i) or ""
                   for i in range(model.ntendon))
     return PlantModel(
         model=model, xml=xml, disk_bodies=tuple(disks), end_bodies=tuple(ends),
         tool_offset=desc.tool_offset, imu_sites=imu_sites,
         gyro_adr=int(model.sensor_adr[gyro0]), acc_adr=int(model.sensor_adr[acc0]),
-        payload_body=bid("payload"), tendon_stiffness=stiffness, rest_ctrl=rest,
+        payload_body=bid("payload"), tendon_stiffness=stiffness, stick_stiffness=stick,
+        rest_ctrl=rest,
         winding=winding_matrix(desc), first_mode=omega1, tendon_names=names,
     )
 

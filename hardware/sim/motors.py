@@ -1,6 +1,7 @@
-"""The tendon motors: position servos with limits, gear backlash and encoders.
+"""The tendon drive: motor servos, gear backlash, encoders, tendon friction.
 
-Each motor is a position servo. Per step of length dt, with e = target - x:
+Motors. Each motor is a position servo. Per step of length dt, with
+e = target - x:
 
     v_des = clip(K e, +-min(v_max, sqrt(2 a_max |e|)))    (can still stop in time)
     v    += clip(v_des - v, +-a_max dt)
@@ -13,16 +14,36 @@ shaft, before the backlash, and reads whole counts (``round(x / lsb) lsb``,
 lsb = 2 pi / counts), as on a hobby servo, so the spool's lag in the play is
 invisible to it.
 
-The state is kept in Python lists: for a handful of motors a plain loop costs
-about 2 us per step, several times less than the same maths as numpy calls
-on tiny arrays.
+Tendons. Each tendon is an elastic cable of stiffness k with rest length
+``c = rest + W spool`` (W the winding matrix), plus friction in the disk
+holes: an elasto-plastic (Dahl-type) element, a stick spring of stiffness
+sigma (= k) anchored at length A, whose anchor is dragged along once its
+force would exceed f:
+
+    tension = k (L - c) + sigma (L - A),   A <- clip(A, L - f/sigma, L + f/sigma)
+
+So friction adds up to f to the tension while the path length L grows and
+takes up to f from it while it shrinks, and a sticking tendon holds its
+length against changes of up to 2 f. Both springs act through one MuJoCo
+tension-only position actuator of gain ``k + sigma`` (see
+:mod:`hardware.sim.model`), with ``ctrl = (k c + sigma A) / (k + sigma)``:
+MuJoCo evaluates the stick spring at the current length (a spring computed
+here from the previous step's length would lag by one step, act as negative
+damping and make the tendons chatter). The anchor moves after each step.
+With f = 0 (or MuJoCo's own tendon frictionloss, see
+:mod:`hardware.sim.config`) sigma is 0 and ``ctrl = c``.
+
+One step of all of it is a single compiled CasADi function evaluated through
+``Function.buffer()`` on preallocated arrays (the MuJoCo tendon lengths and
+actuator controls are bound directly), about 1 us, where the same maths as
+numpy calls on tiny arrays costs some 20 us per physics step.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 
+import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
@@ -31,108 +52,130 @@ from hardware.description import Motors
 Array = NDArray[np.float64]
 
 
-class MotorModel:
-    """``n`` identical tendon motors.
+def _drive_function(n_m: int, n_t: int, limits: Motors, bandwidth: float, dt: float,
+                    half_play: float, winding: Array, rest: Array, stiffness: Array,
+                    stick: Array, friction: float) -> ca.Function:
+    """The one-step map (target, state, L) -> (new state, ctrl)."""
+    tgt = ca.SX.sym("target", n_m)
+    s = ca.SX.sym("state", 3 * n_m + n_t)
+    length = ca.SX.sym("length", n_t)
+    x, v, sp = s[:n_m], s[n_m : 2 * n_m], s[2 * n_m : 3 * n_m]
+    anchor = s[3 * n_m :]
+    e = tgt - x
+    lim = ca.fmin(limits.max_velocity, ca.sqrt(2.0 * limits.max_acceleration * ca.fabs(e)))
+    vd = ca.fmin(ca.fmax(bandwidth * e, -lim), lim)
+    adt = limits.max_acceleration * dt
+    v1 = v + ca.fmin(ca.fmax(vd - v, -adt), adt)
+    x1 = x + v1 * dt
+    sp1 = ca.fmin(ca.fmax(sp, x1 - half_play), x1 + half_play)
+    k = ca.DM(stiffness)
+    sig = ca.DM(stick)
+    slip = ca.DM(np.where(stick > 0.0, friction / np.where(stick > 0.0, stick, 1.0), 0.0))
+    a1 = ca.fmin(ca.fmax(anchor, length - slip), length + slip)
+    cable = ca.DM(rest) + ca.DM(winding) @ sp1
+    ctrl = (k * cable + sig * a1) / (k + sig)
+    return ca.Function("tendon_drive", [tgt, s, length], [ca.vertcat(x1, v1, sp1, a1), ctrl])
+
+
+class TendonDrive:
+    """The motors and tendons of a robot, stepped in place.
 
     Args:
-        n: Number of motors [-].
         limits: Velocity, acceleration, backlash and encoder figures (robot.toml).
         bandwidth: Position-loop gain K [1/s].
         dt: Step length [s].
+        winding: W (n_tendons x n_motors) [m/rad].
+        rest: Cable rest lengths with the motors at zero [m].
+        stiffness: Cable stiffness k of each tendon [N/m].
+        stick: Stick stiffness sigma of each tendon's friction [N/m] (0: none).
+        friction: Friction strength f of each tendon [N].
+        length: The tendon path lengths L, read at each step (bind MuJoCo's
+            ``data.ten_length``) [m].
+        ctrl: Where the cable rest lengths are written (bind ``data.ctrl``) [m].
         backlash: Whether the gear backlash is modelled.
         quantize: Whether the encoder rounds to whole counts.
     """
 
-    def __init__(self, n: int, limits: Motors, bandwidth: float, dt: float,
-                 backlash: bool = True, quantize: bool = True) -> None:
-        self.n = n
+    def __init__(self, limits: Motors, bandwidth: float, dt: float, winding: Array,
+                 rest: Array, stiffness: Array, stick: Array, friction: float, length: Array,
+                 ctrl: Array, backlash: bool = True, quantize: bool = True) -> None:
+        n_t, n_m = winding.shape
+        self.n = n_m
+        self.n_tendons = n_t
+        self.limits = limits
         self.dt = dt
-        self.v_max = limits.max_velocity
-        self.a_max = limits.max_acceleration
-        self.gain = bandwidth
         self.half_play = 0.5 * limits.backlash if backlash else 0.0
         self.lsb = 2.0 * math.pi / limits.encoder_counts if quantize else 0.0
-        self._target = [0.0] * n
-        self._x = [0.0] * n
-        self._v = [0.0] * n
-        self._spool = [0.0] * n
+        for name, a in (("length", length), ("ctrl", ctrl)):
+            if a.shape != (n_t,) or a.dtype != np.float64 or not a.flags.c_contiguous:
+                raise ValueError(f"{name} must be a contiguous float64 array of shape ({n_t},)")
+        self._k = np.asarray(stiffness, dtype=float).copy()
+        self._sigma = np.asarray(stick, dtype=float).copy()
+        self._fun = _drive_function(n_m, n_t, limits, bandwidth, dt, self.half_play,
+                                    np.asarray(winding, float), np.asarray(rest, float),
+                                    self._k, self._sigma, friction)
+        self._rest = np.asarray(rest, dtype=float).copy()
+        self.target = np.zeros(n_m)
+        self._state = np.zeros(3 * n_m + n_t)
+        self._new = np.zeros_like(self._state)
+        self._length = length
+        self._ctrl = ctrl
+        self._buf, self._eval = self._fun.buffer()
+        # the stubs want (index, buffer, size); the runtime takes a memoryview
+        for i, a in enumerate((self.target, self._state, length)):
+            self._buf.set_arg(i, memoryview(a))  # type: ignore[call-arg,arg-type]
+        self._buf.set_res(0, memoryview(self._new))  # type: ignore[call-arg,arg-type]
+        self._buf.set_res(1, memoryview(ctrl))  # type: ignore[call-arg,arg-type]
 
-    def reset(self, angles: Sequence[float] | None = None) -> None:
-        """Put every motor at rest at ``angles`` (default 0) [rad], spool centred."""
-        a = [0.0] * self.n if angles is None else [float(x) for x in angles]
-        self._target = list(a)
-        self._x = list(a)
-        self._spool = list(a)
-        self._v = [0.0] * self.n
-
-    def set_target(self, angles: Array) -> None:
-        """Set the setpoint of every motor [rad]."""
-        self._target = angles.tolist()
-
-    @property
-    def target(self) -> Array:
-        """Setpoints [rad]."""
-        return np.array(self._target)
-
+    # state views
     @property
     def shaft(self) -> Array:
-        """Shaft angles x [rad]."""
-        return np.array(self._x)
+        """Shaft angles x [rad] (a view)."""
+        return self._state[: self.n]
 
     @property
     def velocity(self) -> Array:
-        """Shaft velocities [rad/s]."""
-        return np.array(self._v)
+        """Shaft velocities [rad/s] (a view)."""
+        return self._state[self.n : 2 * self.n]
 
     @property
     def spool(self) -> Array:
-        """Spool (output) angles after the backlash [rad]."""
-        return np.array(self._spool)
+        """Spool (output) angles after the backlash [rad] (a view)."""
+        return self._state[2 * self.n : 3 * self.n]
 
-    def spool_list(self) -> list[float]:
-        """Spool angles as the internal list (do not modify) [rad]."""
-        return self._spool
+    @property
+    def friction(self) -> Array:
+        """Friction force of each tendon at the current lengths, added to its tension [N]."""
+        return np.asarray(self._sigma * (self._length - self._state[3 * self.n :]))
+
+    def reset(self) -> None:
+        """Motors at rest at zero, spools centred, friction relaxed; writes ctrl."""
+        self.target[:] = 0.0
+        self._state[:] = 0.0
+        self._state[3 * self.n :] = self._length
+        self._ctrl[:] = (self._k * self._rest + self._sigma * self._length) / (
+            self._k + self._sigma)
+
+    def set_target(self, angles: Array) -> None:
+        """Set the setpoint of every motor [rad]."""
+        self.target[:] = angles
+
+    def step(self) -> None:
+        """One step: friction anchors from the latest tendon lengths, motors, then ctrl."""
+        self._eval()
+        self._state[:] = self._new
 
     def at_rest(self, tol: float = 1e-9) -> bool:
         """Whether every shaft is at its target and still."""
-        return all(abs(t - x) < tol and abs(v) < tol
-                   for t, x, v in zip(self._target, self._x, self._v, strict=True))
-
-    def step(self) -> None:
-        """Advance every motor by ``dt`` toward its target."""
-        k, vmax, amax, dt, hb = self.gain, self.v_max, self.a_max, self.dt, self.half_play
-        adt = amax * dt
-        two_a = 2.0 * amax
-        tgt, x, v, sp = self._target, self._x, self._v, self._spool
-        for i in range(self.n):
-            e = tgt[i] - x[i]
-            lim = math.sqrt(two_a * abs(e))
-            if lim > vmax:
-                lim = vmax
-            vd = k * e
-            if vd > lim:
-                vd = lim
-            elif vd < -lim:
-                vd = -lim
-            dv = vd - v[i]
-            if dv > adt:
-                dv = adt
-            elif dv < -adt:
-                dv = -adt
-            vi = v[i] + dv
-            v[i] = vi
-            xi = x[i] + vi * dt
-            x[i] = xi
-            s = sp[i]
-            if s < xi - hb:
-                sp[i] = xi - hb
-            elif s > xi + hb:
-                sp[i] = xi + hb
+        e = float(np.max(np.abs(self.target - self.shaft)))
+        return e < tol and float(np.max(np.abs(self.velocity))) < tol
 
     def encoder(self) -> Array:
         """Encoder angle of every shaft [rad] (a new array)."""
-        x = np.array(self._x)
+        x = self._state[: self.n]
         if self.lsb > 0.0:
-            np.rint(x / self.lsb, out=x)
-            x *= self.lsb
-        return x
+            out = x / self.lsb
+            np.rint(out, out=out)
+            out *= self.lsb
+            return out
+        return x.copy()

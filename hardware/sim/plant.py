@@ -34,7 +34,7 @@ from hardware.sim.config import SimConfig, load_sim_config
 from hardware.sim.imu_model import ImuModel
 from hardware.sim.mocap import MotionCapture
 from hardware.sim.model import _TINY_MASS, PlantModel, build_robot
-from hardware.sim.motors import MotorModel
+from hardware.sim.motors import TendonDrive
 
 Array = NDArray[np.float64]
 
@@ -91,7 +91,28 @@ class SimRobot(Robot):
                 f"{self.cfg.source}: the IMU period {imu_period:g} s (imu.rate_hz) must be a "
                 f"whole number of timesteps ({self._dt:g} s)")
         self._imu_every = int(round(every))
-        self.data = mujoco.MjData(self.model)
+        self.data = d = mujoco.MjData(self.model)
+        tc, ms = self.cfg.tendons, self.cfg.motors
+        #: Motors, backlash, encoders and tendon friction (bound to data.ten_length/ctrl).
+        self.motors = TendonDrive(desc.motors, ms.servo_bandwidth, self._dt,
+                                  self.plant.winding, self.plant.rest_ctrl,
+                                  self.plant.tendon_stiffness, self.plant.stick_stiffness,
+                                  tc.frictionloss, d.ten_length, d.ctrl,
+                                  ms.backlash, ms.quantize_encoder)
+        # preallocated views into MuJoCo's arrays (valid for the life of self.data)
+        self._qvel = d.qvel
+        n = desc.n_imus
+        g0, a0 = self.plant.gyro_adr, self.plant.acc_adr
+        self._gyro = d.sensordata[g0 : g0 + 3 * n].reshape(n, 3)
+        self._acc = d.sensordata[a0 : a0 + 3 * n].reshape(n, 3)
+        self._xfrc = d.xfrc_applied
+        self._shape = (desc.n_motors,)
+        self._stroke = desc.motors.stroke
+        self._unclamped = (False,) * desc.n_motors
+        ids = self.plant.disk_bodies
+        if list(ids) != list(range(ids[0], ids[-1] + 1)):
+            raise SimulationError("internal: disk bodies must be consecutive in the model")
+        self._disk_rows = slice(ids[0], ids[-1] + 1)
         self._pushes: list[tuple[int, Array, float, float]] = []
         self._diverged: float | None = None
         self._payload = self.cfg.loads.payload
@@ -102,37 +123,19 @@ class SimRobot(Robot):
         """Reset the plant straight at rest, pretensioned, and settle it; t = 0 after."""
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
-        ss = np.random.SeedSequence(self.seed)
-        imu_seq, mocap_seq = ss.spawn(2)
+        imu_seq, mocap_seq = np.random.SeedSequence(self.seed).spawn(2)
         self.imu = ImuModel(self.cfg.imu, self.desc.n_imus, np.random.default_rng(imu_seq))
         self.mocap = MotionCapture(self.cfg.mocap, np.random.default_rng(mocap_seq))
-        ms = self.cfg.motors
-        self.motors = MotorModel(self.desc.n_motors, self.desc.motors, ms.servo_bandwidth,
-                                 self._dt, ms.backlash, ms.quantize_encoder)
-        self.motors.reset()
         self._pushes.clear()
         self._diverged = None
-        self.set_payload(self._payload)
-        # preallocated views into MuJoCo's arrays (valid for the life of self.data)
-        self._ctrl = d.ctrl
-        self._qvel = d.qvel
-        sd = d.sensordata
-        n = self.desc.n_imus
-        g0, a0 = self.plant.gyro_adr, self.plant.acc_adr
-        self._gyro = sd[g0 : g0 + 3 * n].reshape(n, 3)
-        self._acc = sd[a0 : a0 + 3 * n].reshape(n, 3)
-        self._xfrc = d.xfrc_applied
-        self._wind = np.ascontiguousarray(self.plant.winding)
-        self._rest = self.plant.rest_ctrl.copy()
-        self._tmp = np.zeros(self.model.nu)
-        self._spool = np.zeros(self.desc.n_motors)
-        self._shape = (self.desc.n_motors,)
-        self._unclamped = (False,) * self.desc.n_motors
         self._imu_buf: list[ImuSample] = []
         self._truth_buf: list[GroundTruth] = []
-        self._apply_motors()
+        self.set_payload(self._payload)
+        mujoco.mj_forward(m, d)
+        self.motors.reset()
         n_settle = int(round(self.cfg.integration.settle_time / self._dt))
         for _ in range(n_settle):
+            self.motors.step()
             mujoco.mj_step(m, d)
         self._check(0.0)
         d.time = 0.0
@@ -179,16 +182,15 @@ class SimRobot(Robot):
         self.motors.set_target(applied.angles)
         m, d = self.model, self.data
         imu, mocap = self.imu, self.mocap
+        step_drive = self.motors.step
         for _ in range(self._substeps):
-            self.motors.step()
-            self._apply_motors()
+            step_drive()
             t = d.time
             if self._pushes:
                 self._apply_pushes(t)
             mujoco.mj_step(m, d)
             self._steps += 1
-            v2 = self._qvel.dot(self._qvel)
-            if not v2 < _HUGE:  # also catches NaN
+            if not self._qvel.dot(self._qvel) < _HUGE:  # also catches NaN
                 self._check(t)
             if self._steps % self._imu_every == 0:
                 self._imu_buf.extend(imu.sample(t, self._gyro, self._acc))
@@ -288,7 +290,7 @@ class SimRobot(Robot):
             raise SimulationError("SimRobot is not connected: call connect() first")
 
     def _check(self, t: float) -> None:
-        v2 = float(self._qvel.dot(self._qvel)) if hasattr(self, "_qvel") else 0.0
+        v2 = float(self._qvel.dot(self._qvel))
         ok = math.isfinite(v2) and v2 < _HUGE and bool(np.all(np.isfinite(self.data.qpos)))
         if not ok:
             self._diverged = t
@@ -301,16 +303,13 @@ class SimRobot(Robot):
         # takes this equivalent fast path, anything else (NaN, inf, wrong size,
         # outside the stroke) goes through Robot.clamp.
         a = cmd.angles
-        s = self.desc.motors.stroke
-        if (type(a) is np.ndarray and a.shape == self._shape and a.dtype == np.float64
-                and a.max() <= s and a.min() >= -s):
-            return MotorCommand(cmd.t, a.copy(), self._unclamped)
+        if type(a) is np.ndarray and a.shape == self._shape and a.dtype == np.float64:
+            v = a.tolist()
+            tot = sum(v)
+            s = self._stroke
+            if tot - tot == 0.0 and max(v) <= s and min(v) >= -s:  # finite, inside
+                return MotorCommand(cmd.t, a.copy(), self._unclamped)
         return self.clamp(cmd)
-
-    def _apply_motors(self) -> None:
-        self._spool[:] = self.motors.spool_list()
-        np.dot(self._wind, self._spool, out=self._tmp)
-        np.add(self._rest, self._tmp, out=self._ctrl)
 
     def _apply_pushes(self, t: float) -> None:
         d = self.data
@@ -332,15 +331,15 @@ class SimRobot(Robot):
 
     def _poses(self) -> tuple[Pose, tuple[Pose, ...]]:
         d = self.data
-        pos = d.xpos
-        quat = d.xquat
-        disks = tuple(
-            Pose((float(pos[b, 0]), float(pos[b, 1]), float(pos[b, 2])),
-                 (float(quat[b, 0]), float(quat[b, 1]), float(quat[b, 2]), float(quat[b, 3])))
-            for b in self.plant.disk_bodies
-        )
-        last = self.plant.disk_bodies[-1]
-        z = d.xmat[last].reshape(3, 3)[:, 2] * self.plant.tool_offset
-        p = pos[last] + z
-        tip = Pose((float(p[0]), float(p[1]), float(p[2])), disks[-1].quat)
+        rows = self._disk_rows
+        make = Pose._make
+        disks = tuple(map(make, zip(map(tuple, d.xpos[rows].tolist()),
+                                    map(tuple, d.xquat[rows].tolist()), strict=True)))
+        off = self.plant.tool_offset
+        if off == 0.0:
+            return disks[-1], disks
+        mat = d.xmat[rows.stop - 1]
+        p = disks[-1].position
+        tip = Pose((p[0] + mat[2] * off, p[1] + mat[5] * off, p[2] + mat[8] * off),
+                   disks[-1].quat)
         return tip, disks

@@ -164,20 +164,29 @@ def test_imu_sites_are_rotated_by_the_mounting_misalignment():
     assert cfg.imu_mounting.misalignment[:2] == mis[:2]
 
 
-def test_rest_ctrl_gives_the_pretension_and_damping_is_set():
+def test_rest_lengths_give_the_pretension_and_damping_is_set():
     desc = robot(3, 4)
     cfg = SimConfig()
     pm = build_robot(desc, cfg)
     m = pm.model
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
-    d.ctrl[:] = pm.rest_ctrl
+    k, sig = pm.tendon_stiffness, pm.stick_stiffness
+    # the actuator is the cable (k) plus the friction stick element (sigma)
+    assert np.allclose(m.actuator_gainprm[:, 0], k + sig) and np.all(sig > 0.0)
+    d.ctrl[:] = (k * pm.rest_ctrl + sig * d.ten_length) / (k + sig)
     mujoco.mj_forward(m, d)
     assert np.allclose(-d.actuator_force, cfg.tendons.pretension)
     # stiffness EA / free length, distal tendons longer hence softer
     free = [0.15 * (s + 1) + cfg.tendons.lead_length for s in range(3) for _ in range(4)]
-    assert np.allclose(pm.tendon_stiffness, cfg.tendons.axial_stiffness / np.array(free))
+    assert np.allclose(k, cfg.tendons.axial_stiffness / np.array(free))
     assert np.all(m.dof_damping > 0.0) and pm.first_mode > 0.0
+    # MuJoCo's own frictionloss instead: no stick element, frictionloss on the tendons
+    alt = sim_config_from_dict({"tendons": {"friction_model": "frictionloss"}})
+    pm2 = build_robot(desc, alt)
+    assert np.all(pm2.stick_stiffness == 0.0)
+    assert np.allclose(pm2.model.tendon_frictionloss, alt.tendons.frictionloss)
+    assert np.all(pm.model.tendon_frictionloss == 0.0)
 
 
 def test_gravity_follows_the_mounting_and_can_be_switched_off():

@@ -246,3 +246,50 @@ def test_one_ms_step_matches_a_four_times_smaller_one(desc, kin):
             hold(r, kin.motor_matrix @ q, 2.0)
             tips.append(np.array(r.truth().tip.position))
     assert np.linalg.norm(tips[0] - tips[1]) < 2e-5
+
+
+def test_friction_makes_the_rest_pose_depend_on_the_path(desc, kin):
+    # approach the same motor command from a larger and a smaller bend: with
+    # friction the robot stops short on each side (hysteresis the tendon
+    # model cannot see); without friction both land on the same pose
+    q = np.zeros(desc.n_q)
+    q[0] = 0.5
+    q[2] = 0.3
+    gaps = {}
+    for model, f in (("elastoplastic", 1.0), ("elastoplastic", 0.0)):
+        tips = []
+        for scale in (1.6, 0.4):
+            r = SimRobot(desc, _cfg(tendons={"frictionloss": f, "friction_model": model},
+                                    motors={"backlash": False}), seed=14)
+            with r:
+                hold(r, kin.motor_matrix @ (scale * q), 1.0)
+                hold(r, kin.motor_matrix @ q, 1.5)
+                tips.append(np.array(r.truth().tip.position))
+        gaps[(model, f)] = float(np.linalg.norm(tips[0] - tips[1]))
+    assert gaps[("elastoplastic", 0.0)] < 2e-5
+    assert gaps[("elastoplastic", 1.0)] > 1e-3
+
+
+def test_drive_respects_motor_limits_backlash_and_encoder_counts(desc):
+    r = SimRobot(desc, _cfg(), seed=15)
+    with r:
+        lim = desc.motors
+        vel = []
+        cmd = np.array([8.0, -8.0, 3.0, -1.0, 0.5, 0.0])
+        prev_v = r.motors.velocity.copy()
+        for _ in range(2500):
+            r.write(MotorCommand(r.time, cmd))
+            v = r.motors.velocity.copy()
+            assert np.all(np.abs(v) <= lim.max_velocity + 1e-12)
+            assert np.all(np.abs(v - prev_v) <= lim.max_acceleration * 1e-3 + 1e-9)
+            prev_v = v
+            vel.append(v)
+        assert np.allclose(r.motors.shaft, cmd, atol=1e-9)  # arrived, no overshoot left
+        assert np.max(np.abs(vel)) == pytest.approx(lim.max_velocity)
+        # the spool lags the shaft by half the backlash after a move
+        lag = r.motors.spool - r.motors.shaft
+        assert np.all(np.abs(lag) <= lim.backlash / 2 + 1e-12)
+        assert np.abs(lag[0]) == pytest.approx(lim.backlash / 2)
+        lsb = 2 * math.pi / lim.encoder_counts
+        enc = r.read().motor_angles
+        assert np.allclose(enc / lsb, np.round(enc / lsb)) and np.all(np.abs(enc - cmd) <= lsb)
