@@ -4,17 +4,19 @@ This is the only module of tdcr that imports rerun. The entity tree is stable
 and documented in ``docs/telemetry.md``; :data:`ENTITY_TREE` lists it in code.
 
 Cost model (rerun-sdk 0.41, measured in ``bench/telemetry_cost.py``): one
-``rr.log`` costs tens of microseconds, so nothing is logged per tick. Every
-value goes into a preallocated numpy buffer; every ``batch_ticks`` ticks each
-entity is sent once with ``send_columns``. Shapes (backbones, disks, tips and
-their trails) are computed at no more than ``shape_hz`` by one compiled CasADi
-function per estimator and are batched the same way. Arrow arrays are built
-directly from the buffers (copies, so the buffers can be reused at once).
+``rr.log`` costs tens of microseconds, and so does every chunk sent, whatever
+its size, so nothing is logged per tick and chunks are few. Every value goes
+into a preallocated numpy buffer. Every ``batch_ticks`` ticks each tick-rate
+entity (motors, raw IMU, timing) is sent once with ``send_columns``; the
+slower entities (motion-capture errors and attitude, shapes and tips, roll and
+pitch, the command) every ``SLOW_BATCHES`` batches. Shapes are computed at no
+more than ``shape_hz`` by one compiled CasADi function per estimator. Arrow
+arrays are built directly from copies of the buffers, so the buffers are
+reused at once.
 
 Timeline ``time`` is the reference time [s] given by the control loop (negative
-during calibration and settling). Raw IMU samples also carry ``imu_time``, the
-sample's own clock [s]. Values are SI unless the entity name says otherwise
-(``_mm``, ``_deg``).
+during calibration and settling). Values are SI unless the entity name says
+otherwise (``_mm``, ``_deg``).
 
 Listening and connecting: ``spawn`` starts a viewer bound to 127.0.0.1 only
 (the viewer's own default binds 0.0.0.0, so it is started here with
@@ -53,7 +55,6 @@ from hardware.messages import GroundTruth, ImuSample
 Array = NDArray[np.float64]
 
 TIMELINE = "time"
-IMU_TIMELINE = "imu_time"
 DEFAULT_PORT = 9876
 DEFAULT_URL = f"rerun+http://127.0.0.1:{DEFAULT_PORT}/proxy"
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
@@ -62,13 +63,14 @@ BACKBONE_POINTS_PER_SECTION = 10
 TRAIL_S = 2.0  # trail length behind each tip [s]
 TRAIL_HZ = 15.0  # largest rate of trail points [Hz]
 _EPS_T = 1e-9  # slack on the shape period against float rounding [s]
+SLOW_BATCHES = 2  # slow entities are sent every SLOW_BATCHES batches [-]
 _RAD2DEG = 180.0 / math.pi
 
 #: The entity tree: (path, what is logged there, unit, rate). ``<est>`` is an
 #: estimator name, ``<src>`` an estimator or ``truth``, ``<i>`` an IMU index and
 #: ``<j>`` a motor index. Rates: ``tick`` (every control tick), ``mocap`` (every
 #: ground-truth sample), ``shape`` (at most shape_hz), ``sample`` (every IMU
-#: sample), ``static`` (once).
+#: sample), ``change`` (when the value changes), ``static`` (once).
 ENTITY_TREE: tuple[tuple[str, str, str, str], ...] = (
     ("world", "ViewCoordinates, right-handed, z up (against gravity)", "-", "static"),
     ("world/robot", "Transform3D, robot base frame -> world (from the mounting)", "-", "static"),
@@ -78,18 +80,18 @@ ENTITY_TREE: tuple[tuple[str, str, str, str], ...] = (
     ("world/robot/reference", "LineStrips3D [tip trail], Points3D tip", "m", "shape"),
     ("errors/tip_mm/<est>", "Scalars, |tip(est) - tip(truth)|", "mm", "mocap"),
     ("errors/tracking_mm", "Scalars, |tip(truth) - reference|", "mm", "mocap"),
-    ("attitude/roll_deg/reference", "Scalars, commanded tip roll", "deg", "tick"),
+    ("attitude/roll_deg/reference", "Scalars, commanded tip roll", "deg", "shape"),
     ("attitude/roll_deg/truth", "Scalars, actual tip roll", "deg", "mocap"),
     ("attitude/roll_deg/estimates", "Scalars, one series per estimator", "deg", "shape"),
-    ("attitude/pitch_deg/reference", "Scalars, commanded tip pitch", "deg", "tick"),
+    ("attitude/pitch_deg/reference", "Scalars, commanded tip pitch", "deg", "shape"),
     ("attitude/pitch_deg/truth", "Scalars, actual tip pitch", "deg", "mocap"),
     ("attitude/pitch_deg/estimates", "Scalars, one series per estimator", "deg", "shape"),
-    ("control/q_cmd", "Scalars, series u1x, u1y, u2x, ...", "rad", "tick"),
+    ("control/q_cmd", "Scalars, series u1x, u1y, u2x, ...", "rad", "shape"),
     ("motors", "Scalars, series m<j> command (thick), m<j> measured (thin, same colour)",
      "rad", "tick"),
     ("imu/<i>/gyro", "Scalars, series x, y, z (IMU frame)", "rad/s", "sample"),
     ("imu/<i>/acc", "Scalars, series x, y, z (IMU frame, gravity included)", "m/s^2", "sample"),
-    ("health/qp_status", "Scalars, IK solver status code", "-", "tick"),
+    ("health/qp_status", "Scalars, IK solver status code, as steps", "-", "change"),
     ("health/time_s", "Scalars, series qp_solve (IK solve), tick (controller)", "s", "tick"),
 )
 
@@ -228,12 +230,9 @@ class _ScalarEntity(NamedTuple):
 class _ScalarGroup:
     """Rows of scalars sharing one time column, sent entity by entity."""
 
-    def __init__(self, capacity: int, width: int, entities: Sequence[_ScalarEntity],
-                 extra_index: str | None = None) -> None:
+    def __init__(self, capacity: int, width: int, entities: Sequence[_ScalarEntity]) -> None:
         self.capacity = capacity
         self.t = np.zeros(capacity)
-        self.t2 = np.zeros(capacity)
-        self.extra_index = extra_index
         self.data = np.zeros((capacity, width))
         self.entities = tuple(entities)
         self.n = 0
@@ -244,8 +243,6 @@ class _ScalarGroup:
             return
         self.n = 0
         indexes = [_Times(TIMELINE, self.t[:n])]
-        if self.extra_index:
-            indexes.append(_Times(self.extra_index, self.t2[:n]))
         block = self.data[:n]
         d = tel._c["scalars"]
         for e in self.entities:
@@ -564,13 +561,20 @@ def _rotation_to_up(g: tuple[float, float, float]) -> tuple[list[float], float]:
 class Telemetry:
     """Everything a run shows in the rerun viewer, written to ``run_dir/recording.rrd``.
 
+    Two cadences keep the number of rerun chunks (each costs tens of
+    microseconds whatever its size) low: tick-rate entities (motors, raw IMU,
+    timing) are sent every ``batch_ticks`` ticks; slower ones (motion-capture
+    errors and attitude, shapes, roll/pitch, the command) every
+    ``SLOW_BATCHES * batch_ticks`` ticks, so each of their chunks holds ten
+    frames or more. :meth:`close` and :meth:`flush` send everything.
+
     Args:
         run_dir: The run directory (created if missing).
         kin: Kinematics of the robot.
         estimators: Estimator names, in display order (entity-path safe).
         rate_hz: Control rate, to size the buffers [Hz].
         shape_hz: Largest rate of the 3-D shapes [Hz].
-        batch_ticks: Ticks per batch: every entity is sent once per batch [-].
+        batch_ticks: Ticks per batch of the tick-rate entities [-].
         spawn: Start a viewer on 127.0.0.1 and stream to it.
         connect: Stream to a running viewer (loopback URL or port, see
             :func:`loopback_url`), or None.
@@ -584,6 +588,7 @@ class Telemetry:
         sends: ``send_columns`` calls made [-].
         shape_frames: Estimated-shape frames logged [-].
         truth_rejected: Ground-truth samples whose disk count did not match [-].
+        imu_rejected: IMU samples with an index outside the robot's IMUs [-].
         url: Where it streams live, or None.
         link_error: Why the live stream could not be drained at close ("" if it was).
     """
@@ -591,8 +596,8 @@ class Telemetry:
     def __init__(self, run_dir: Path, kin: Kinematics, estimators: Sequence[str],
                  rate_hz: float = 1000.0, shape_hz: float = 50.0, batch_ticks: int = 100,
                  spawn: bool = False, connect: str | None = None, name: str = "tdcr") -> None:
-        for key, v, lo in (("rate_hz", rate_hz, 0.0), ("shape_hz", shape_hz, 0.0)):
-            if not (math.isfinite(v) and v > lo):
+        for key, v in (("rate_hz", rate_hz), ("shape_hz", shape_hz)):
+            if not (math.isfinite(v) and v > 0.0):
                 raise ConfigError("telemetry", key, v, "a finite rate > 0 Hz")
         if not isinstance(batch_ticks, int) or batch_ticks < 1:
             raise ConfigError("telemetry", "batch_ticks", batch_ticks, "an integer >= 1")
@@ -627,6 +632,7 @@ class Telemetry:
         self._shape_dt = 1.0 / self.shape_hz
         self._last_shape_t = -math.inf
         self._last_truth_shape_t = -math.inf
+        self._batches = 0
 
         url = None
         if spawn:
@@ -664,54 +670,58 @@ class Telemetry:
         self._fast_tips = FastFunction(kin.f_tip.map(len(names)))
         qin = self._fast_tips.args[0]
         self._q_last = {e: qin[k * self.n_q : (k + 1) * self.n_q] for k, e in enumerate(names)}
-        self._tips_out = self._fast_tips.out(0, (3, len(names)))
+        self._q_pairs = tuple(self._q_last.items())
         self._tip_ref = np.zeros(3)
         self._have_tip_ref = False
-        self._est_tip = np.zeros(3)
+        self._rp_ref = np.zeros(2)
+        self._have_rp_ref = False
+        self._q_cmd = np.zeros(self.n_q)
+        self._qp_status: float | None = None
+        self._last_t = -math.inf
 
     # set-up -------------------------------------------------------------------------
     def _build_buffers(self) -> None:
         b = self.batch_ticks
+        slow = SLOW_BATCHES * b
         n_q, m, ne = self.n_q, self.n_motors, len(self.estimators)
         ar = np.arange
-        # Tick group columns: q_cmd | motor_cmd | motor_meas | qp_status, qp_solve_s, tick_s
-        o_cmd, o_meas, o_h = n_q, n_q + m, n_q + 2 * m
-        ents = [_ScalarEntity("control/q_cmd", ar(n_q), 1.0)]
-        interleaved = np.ravel(np.column_stack([ar(o_cmd, o_meas), ar(o_meas, o_h)]))
-        ents += [_ScalarEntity("motors", interleaved, 1.0),
-                 _ScalarEntity("health/qp_status", np.array([o_h]), 1.0),
-                 _ScalarEntity("health/time_s", ar(o_h + 1, o_h + 3), 1.0)]
-        self._g_tick = _ScalarGroup(b, o_h + 3, ents)
-        self._o = (o_cmd, o_meas, o_h)
-        self._g_rp_ref = _ScalarGroup(b, 2, [
-            _ScalarEntity("attitude/roll_deg/reference", np.array([0]), _RAD2DEG),
-            _ScalarEntity("attitude/pitch_deg/reference", np.array([1]), _RAD2DEG)])
-        # IMU samples may come several per tick: room for 4 per tick, flushed early if full.
+        # Tick rate, sent every batch: motor_cmd | motor_meas | qp_solve_s, tick_s.
+        interleaved = np.ravel(np.column_stack([ar(m), ar(m, 2 * m)]))
+        self._g_tick = _ScalarGroup(b, 2 * m + 2, [
+            _ScalarEntity("motors", interleaved, 1.0),
+            _ScalarEntity("health/time_s", ar(2 * m, 2 * m + 2), 1.0)])
+        # IMU samples may come several per tick: room for 4 per tick, sent early if full.
         self._g_imu = [
             _ScalarGroup(4 * b, 6, [_ScalarEntity(f"imu/{i}/gyro", ar(3), 1.0),
-                                    _ScalarEntity(f"imu/{i}/acc", ar(3, 6), 1.0)],
-                         extra_index=IMU_TIMELINE)
+                                    _ScalarEntity(f"imu/{i}/acc", ar(3, 6), 1.0)])
             for i in range(self.n_imus)]
-        self._g_truth = _ScalarGroup(b, ne + 2, [
+        # Slow groups, sent every SLOW_BATCHES batches.
+        self._g_status = _ScalarGroup(slow, 1, [_ScalarEntity("health/qp_status", ar(1), 1.0)])
+        self._g_truth = _ScalarGroup(slow, ne + 2, [
             *[_ScalarEntity(f"errors/tip_mm/{e}", np.array([k]), 1e3)
               for k, e in enumerate(self.estimators)],
             _ScalarEntity("attitude/roll_deg/truth", np.array([ne]), _RAD2DEG),
             _ScalarEntity("attitude/pitch_deg/truth", np.array([ne + 1]), _RAD2DEG)])
-        self._g_track = _ScalarGroup(b, 1, [_ScalarEntity("errors/tracking_mm", ar(1), 1e3)])
-        cap = int(math.ceil(b * self.shape_hz / self.rate_hz)) + 2
-        # Estimated roll/pitch at shape rate: columns roll per estimator | pitch per estimator.
-        self._g_rp_est = _ScalarGroup(cap, 2 * ne, [
-            _ScalarEntity("attitude/roll_deg/estimates", ar(ne), _RAD2DEG),
-            _ScalarEntity("attitude/pitch_deg/estimates", ar(ne, 2 * ne), _RAD2DEG)])
+        self._g_track = _ScalarGroup(slow, 1, [_ScalarEntity("errors/tracking_mm", ar(1), 1e3)])
+        cap = int(math.ceil(slow * self.shape_hz / self.rate_hz)) + 2
+        # At shape rate: q_cmd | roll per estimator | pitch per estimator.
+        self._g_frame = _ScalarGroup(cap, n_q + 2 * ne, [
+            _ScalarEntity("control/q_cmd", ar(n_q), 1.0),
+            _ScalarEntity("attitude/roll_deg/estimates", ar(n_q, n_q + ne), _RAD2DEG),
+            _ScalarEntity("attitude/pitch_deg/estimates", ar(n_q + ne, n_q + 2 * ne), _RAD2DEG)])
+        self._g_rp_ref = _ScalarGroup(cap, 2, [
+            _ScalarEntity("attitude/roll_deg/reference", np.array([0]), _RAD2DEG),
+            _ScalarEntity("attitude/pitch_deg/reference", np.array([1]), _RAD2DEG)])
         every = max(1, int(round(self.shape_hz / TRAIL_HZ)))
         trail = (max(2, int(round(TRAIL_S * self.shape_hz / every))), every)
         k = 1 + BACKBONE_POINTS_PER_SECTION * self.kin.desc.n_sections
         self._g_shape = {e: _ShapeGroup(e, cap, k, self.n_disks, trail) for e in self.estimators}
         self._g_truth_shape = _ShapeGroup("truth", cap, 1 + self.n_disks, self.n_disks, trail)
         self._g_ref_shape = _ShapeGroup("reference", cap, 0, 0, trail)
-        self._groups: list[_ScalarGroup | _ShapeGroup] = [
-            self._g_tick, self._g_rp_ref, *self._g_imu, self._g_truth, self._g_track,
-            self._g_rp_est, *self._g_shape.values(), self._g_truth_shape, self._g_ref_shape]
+        self._fast_groups: list[_ScalarGroup | _ShapeGroup] = [self._g_tick, *self._g_imu]
+        self._slow_groups: list[_ScalarGroup | _ShapeGroup] = [
+            self._g_status, self._g_truth, self._g_track, self._g_frame, self._g_rp_ref,
+            *self._g_shape.values(), self._g_truth_shape, self._g_ref_shape]
 
     def _log_static(self) -> None:
         s = self.stream
@@ -777,7 +787,13 @@ class Telemetry:
     def tick(self, t: float, q: Mapping[str, Array], q_cmd: Array, tip_ref: Array | None,
              rp_ref: Array | None, imu: Sequence[ImuSample], motor_cmd: Array,
              motor_meas: Array, qp_status: int, qp_solve_s: float, tick_s: float) -> None:
-        """Record one control tick (buffers only; a batch is sent every ``batch_ticks``).
+        """Record one control tick into the buffers (nothing is sent per tick).
+
+        Raw IMU samples are placed at ``t`` minus their age relative to the
+        newest sample of the tick (``imu`` is in time order), so samples that
+        arrive together keep their spacing. The QP status is recorded when it
+        changes (as a step), the command, reference roll/pitch and shapes at
+        ``shape_hz``.
 
         Args:
             t: Reference time [s].
@@ -785,7 +801,7 @@ class Telemetry:
             q_cmd: Commanded configuration (2n,) [rad].
             tip_ref: Reference tip position (3,) [m], or None.
             rp_ref: Reference tip roll/pitch (2,) [rad], or None.
-            imu: The raw IMU samples of this tick.
+            imu: The raw IMU samples of this tick, in time order.
             motor_cmd: Motor setpoints (m,) [rad].
             motor_meas: Measured motor angles (m,) [rad].
             qp_status: IK solver status code [-].
@@ -802,62 +818,74 @@ class Telemetry:
         i = g.n
         g.t[i] = t
         row = g.data[i]
-        o_cmd, o_meas, o_h = self._o
-        row[:o_cmd] = q_cmd
-        row[o_cmd:o_meas] = motor_cmd
-        row[o_meas:o_h] = motor_meas
-        row[o_h] = qp_status
-        row[o_h + 1] = qp_solve_s
-        row[o_h + 2] = tick_s
+        m = self.n_motors
+        row[:m] = motor_cmd
+        row[m : 2 * m] = motor_meas
+        row[2 * m] = qp_solve_s
+        row[2 * m + 1] = tick_s
         g.n = i + 1
-        q_last = self._q_last
         try:
-            for e in self.estimators:
-                q_last[e][:] = q[e]
+            for e, q_e in self._q_pairs:
+                q_e[:] = q[e]
         except KeyError as exc:
             raise DataError(f"telemetry: tick() got no q for estimator {exc}; "
                             f"expected {list(self.estimators)}") from None
-        if rp_ref is not None:
-            gr = self._g_rp_ref
-            gr.t[gr.n] = t
-            gr.data[gr.n] = rp_ref
-            gr.n += 1
+        if qp_status != self._qp_status:
+            self._status_change(t, float(qp_status))
+        self._last_t = t
         if tip_ref is None:
             self._have_tip_ref = False
         else:
             self._tip_ref[:] = tip_ref
             self._have_tip_ref = True
-        gi = self._g_imu
-        n_imus = self.n_imus
-        for k, ts, gyro, acc in imu:  # unpacking beats NamedTuple attribute access
-            if not 0 <= k < n_imus:
-                self.imu_rejected += 1
-                continue
-            grp = gi[k]
-            n = grp.n
-            grp.t[n] = t
-            grp.t2[n] = ts
-            grp.data[n] = gyro + acc
-            grp.n = n + 1
-            if grp.n == grp.capacity:
-                grp.flush(self)
+        if imu:
+            newest = imu[-1][1]
+            gi = self._g_imu
+            n_imus = self.n_imus
+            for k, ts, gyro, acc in imu:  # unpacking beats NamedTuple attribute access
+                if not 0 <= k < n_imus:
+                    self.imu_rejected += 1
+                    continue
+                grp = gi[k]
+                n = grp.n
+                grp.t[n] = t - (newest - ts)
+                grp.data[n] = gyro + acc
+                grp.n = n + 1
+                if grp.n == grp.capacity:
+                    grp.flush(self)
         if t - self._last_shape_t >= self._shape_dt - _EPS_T:
             self._last_shape_t = t
-            self._shapes(t)
+            self._frame(t, q_cmd, rp_ref)
         self.ticks += 1
         if g.n == g.capacity:
-            self._flush_all()
+            self._batch()
         self.cost_s += time.perf_counter() - c0
 
-    def _shapes(self, t: float) -> None:
-        """Shapes, tips and roll/pitch of every estimator, and the reference tip."""
+    def _status_change(self, t: float, status: float) -> None:
+        """Record a QP status change as a step (old value just before, new at t)."""
+        g = self._g_status
+        if self._qp_status is not None:
+            g.t[g.n] = self._last_t
+            g.data[g.n, 0] = self._qp_status
+            g.n += 1
+        g.t[g.n] = t
+        g.data[g.n, 0] = status
+        g.n += 1
+        self._qp_status = status
+        if g.n >= g.capacity - 1:
+            g.flush(self)
+
+    def _frame(self, t: float, q_cmd: Array, rp_ref: Array | None) -> None:
+        """One shape frame: estimators' shapes, tips and roll/pitch; command; reference."""
         fast = self._shape
         bb, cen, qt, tip, rp = self._shape_views
-        ga = self._g_rp_est
+        ga = self._g_frame
         ne = len(self.estimators)
+        n_q = self.n_q
         ia = ga.n
         ga.t[ia] = t
         arow = ga.data[ia]
+        arow[:n_q] = q_cmd
         for k, e in enumerate(self.estimators):
             fast(self._q_last[e])
             g = self._g_shape[e]
@@ -865,26 +893,32 @@ class Telemetry:
             g.backbone[i] = bb
             g.centers[i] = cen
             g.quats[i] = qt
-            arow[k] = rp[0]
-            arow[ne + k] = rp[1]
+            arow[n_q + k] = rp[0]
+            arow[n_q + ne + k] = rp[1]
             if g.n == g.capacity:
                 g.flush(self)
         ga.n = ia + 1
         if ga.n == ga.capacity:
             ga.flush(self)
         self.shape_frames += 1
-        if self._have_tip_ref:
-            gr = self._g_ref_shape
-            gr.add(t, self._tip_ref)
+        if rp_ref is not None:
+            gr = self._g_rp_ref
+            gr.t[gr.n] = t
+            gr.data[gr.n] = rp_ref
+            gr.n += 1
             if gr.n == gr.capacity:
                 gr.flush(self)
+        if self._have_tip_ref:
+            gs = self._g_ref_shape
+            gs.add(t, self._tip_ref)
+            if gs.n == gs.capacity:
+                gs.flush(self)
 
     def truth(self, gt: GroundTruth, t_ref: float) -> None:
         """Record one motion-capture sample: errors at mocap rate, shapes at ``shape_hz``.
 
-        Tip errors compare each estimator's latest ``q`` (from the last tick)
-        with this sample; the tracking error compares it with the latest
-        reference tip.
+        Tip errors compare each estimator's ``q`` of the latest tick with this
+        sample; the tracking error compares it with the latest reference tip.
 
         Args:
             gt: The sample (tip and disk poses in the base frame).
@@ -902,16 +936,17 @@ class Telemetry:
         i = g.n
         g.t[i] = t_ref
         row = g.data[i]
-        self._fast_tips()
-        est = self._tips_out
+        est = self._fast_tips()[0].tolist()  # x0 y0 z0 x1 ... : plain floats are cheaper
         ne = len(self.estimators)
         for k in range(ne):
-            row[k] = math.sqrt((est[0, k] - px) ** 2 + (est[1, k] - py) ** 2
-                               + (est[2, k] - pz) ** 2)
+            row[k] = math.sqrt((est[3 * k] - px) ** 2 + (est[3 * k + 1] - py) ** 2
+                               + (est[3 * k + 2] - pz) ** 2)
         w, x, y, z = gt.tip.quat
         row[ne] = math.atan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
         row[ne + 1] = math.asin(max(-1.0, min(1.0, -2 * (x * z - w * y))))
         g.n = i + 1
+        if g.n == g.capacity:
+            g.flush(self)
         if self._have_tip_ref:
             gk = self._g_track
             r = self._tip_ref
@@ -920,8 +955,6 @@ class Telemetry:
             gk.n += 1
             if gk.n == gk.capacity:
                 gk.flush(self)
-        if g.n == g.capacity:
-            g.flush(self)
         if t_ref - self._last_truth_shape_t >= self._shape_dt - _EPS_T:
             self._truth_shape(gt, t_ref)
         self.truths += 1
@@ -936,15 +969,26 @@ class Telemetry:
         i = g.add(t_ref, np.asarray(gt.tip.position, dtype=float))
         bb = g.backbone[i]
         bb[0] = 0.0
-        bb[1:] = [d.position for d in gt.disks]
-        g.centers[i] = bb[1:]
-        g.quats[i] = [(d.quat[1], d.quat[2], d.quat[3], d.quat[0]) for d in gt.disks]
+        poses = np.array([p + r for p, r in gt.disks])  # x y z qw qx qy qz per disk
+        bb[1:] = poses[:, :3]
+        g.centers[i] = poses[:, :3]
+        g.quats[i, :, :3] = poses[:, 4:]  # rerun wants (x, y, z, w)
+        g.quats[i, :, 3] = poses[:, 3]
         if g.n == g.capacity:
             g.flush(self)
 
     # batches and the end ----------------------------------------------------------------
+    def _batch(self) -> None:
+        """Send the tick-rate groups; every SLOW_BATCHES batches the slow ones too."""
+        for g in self._fast_groups:
+            g.flush(self)
+        self._batches += 1
+        if self._batches % SLOW_BATCHES == 0:
+            for g in self._slow_groups:
+                g.flush(self)
+
     def _flush_all(self) -> None:
-        for g in self._groups:
+        for g in (*self._fast_groups, *self._slow_groups):
             g.flush(self)
 
     def flush(self) -> None:

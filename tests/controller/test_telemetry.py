@@ -65,8 +65,9 @@ def session(kin, tmp_path: Path, ticks: int, t0: float = -0.5, truth: bool = Tru
         imu = tuple(ImuSample(i, t + 10.0, (0.01 * i, 0.02, math.sin(t)), (0.0, 0.1 * i, 9.81))
                     for i in range(3))
         alpha = kin.motor_matrix @ qs["fused"]
+        status = 1 if k < ticks // 2 else 2  # one change of the QP status, half way
         tel.tick(t, qs, qs["fused"], np.array([0.05, 0.01 * t, 0.4]),
-                 np.array([0.1 * t, -0.05]), imu, alpha, alpha + 0.001, k % 3, 1e-5 * k, 2e-5)
+                 np.array([0.1 * t, -0.05]), imu, alpha, alpha + 0.001, status, 1e-5 * k, 2e-5)
         if truth and k % MOCAP_EVERY == 0:
             tel.truth(truth_of(kin, t), t)
     if close:
@@ -137,23 +138,35 @@ def test_blueprint_is_in_the_recording(recorded):
     assert kinds == ["blueprint"]
 
 
-def test_scalars_are_batched_one_chunk_per_entity_per_batch(recorded):
-    per_entity: dict[str, list[int]] = {}
-    for c in chunks(recorded.path):
-        if c.entity_path == "/health/qp_status" and not c.is_static:
-            per_entity.setdefault(c.entity_path, []).append(c.num_rows)
-    rows = per_entity["/health/qp_status"]
-    assert sum(rows) == 3000
-    assert rows == [100] * 30  # one send per batch of batch_ticks, nothing per tick
-    # Sends: every batch sends each entity once (IMU entities of 3 IMUs, etc.), not per tick.
-    assert recorded.sends < 3000 / 100 * 40
+def chunk_rows(path: Path, entity: str) -> list[int]:
+    return [c.num_rows for c in chunks(path) if c.entity_path == entity and not c.is_static]
+
+
+def test_entities_are_batched_one_chunk_per_batch(recorded):
+    # Tick-rate entities: one chunk of batch_ticks rows per batch, nothing per tick.
+    assert chunk_rows(recorded.path, "/motors") == [100] * 30
+    assert chunk_rows(recorded.path, "/imu/2/gyro") == [100] * 30
+    # Slow entities: one chunk every SLOW_BATCHES batches.
+    slow = 100 * T.SLOW_BATCHES
+    assert chunk_rows(recorded.path, "/errors/tip_mm/paper") == [slow // MOCAP_EVERY] * (
+        3000 // slow)
+    assert chunk_rows(recorded.path, "/world/robot/paper") == [slow // 20] * (3000 // slow)
+    n_fast = 2 + 2 * 3  # motors, health/time_s, gyro and acc of 3 IMUs
+    assert recorded.sends <= 30 * n_fast + 3000 // slow * 20
+
+
+def test_qp_status_is_recorded_as_steps(recorded):
+    t, vals = column(recorded.path, "/health/qp_status", "Scalars:scalars")
+    assert [v[0] for v in vals] == [1.0, 1.0, 2.0]
+    assert t[0] == pytest.approx(-0.5) and t[1] == pytest.approx(0.999)
+    assert t[2] == pytest.approx(1.0)
 
 
 def test_no_rr_log_per_tick(kin, tmp_path, monkeypatch):
     tel = Telemetry(tmp_path / "run", kin, ESTS)
     calls = []
     monkeypatch.setattr(tel.stream, "log", lambda *a, **k: calls.append(a))
-    sends = []
+    sends: list[str] = []
     orig = tel.stream.send_columns
     monkeypatch.setattr(tel.stream, "send_columns",
                         lambda *a, **k: (sends.append(a[0]), orig(*a, **k)))
@@ -162,10 +175,13 @@ def test_no_rr_log_per_tick(kin, tmp_path, monkeypatch):
         tel.tick(k / RATE, qs, qs["paper"], None, None, (), np.zeros(6), np.zeros(6), 0, 0.0,
                  0.0)
     assert calls == []
-    n_first = len(sends)
-    assert n_first == 2 * len(set(sends))  # two batches, each entity once per batch
-    tel.close()
-    assert len(sends) == 3 * len(set(sends))  # close() sent the partial third batch
+    assert sends.count("motors") == 2 and sends.count("health/time_s") == 2  # 2 batches
+    assert sends.count("world/robot/paper") == 1 and sends.count("control/q_cmd") == 1
+    tel.close()  # sends the partial batches
+    assert sends.count("motors") == 3 and sends.count("world/robot/paper") == 2
+    slow = set(sends) - {"motors", "health/time_s", "health/qp_status"}
+    assert len(slow) == 6 and all(sends.count(e) == 2 for e in slow)
+    assert sends.count("health/qp_status") == 1  # one row (the first status), sent once
 
 
 def test_shapes_are_at_most_shape_hz(recorded):
@@ -188,7 +204,7 @@ def test_close_twice_keeps_a_partial_batch(kin, tmp_path):
     tel = session(kin, tmp_path, 250, t0=0.0)  # 2 full batches + 50 ticks
     tel.close()  # second close: no error, nothing lost
     rows = rows_by_entity(tel.path)
-    assert rows["/health/qp_status"] == 250
+    assert rows["/motors"] == 250
     t, vals = column(tel.path, "/health/time_s", "Scalars:scalars")
     assert t[-1] == pytest.approx(0.249)
     assert vals[-1][0] == pytest.approx(1e-5 * 249)  # qp_solve_s of the last tick
@@ -206,8 +222,8 @@ def test_close_twice_keeps_a_partial_batch(kin, tmp_path):
 def test_close_without_a_full_batch_keeps_everything(kin, tmp_path):
     tel = session(kin, tmp_path, 37, t0=0.0)
     rows = rows_by_entity(tel.path)
-    assert rows["/control/q_cmd"] == 37 and rows["/errors/tip_mm/paper"] == 10
-    assert rows["/world/robot/paper"] == 2  # t = 0 and t = 0.02
+    assert rows["/motors"] == 37 and rows["/errors/tip_mm/paper"] == 10
+    assert rows["/world/robot/paper"] == 2 and rows["/control/q_cmd"] == 2  # t = 0, 0.02
 
 
 def test_recorded_values(recorded, kin):
@@ -222,24 +238,19 @@ def test_recorded_values(recorded, kin):
     t, vals = column(path, "/attitude/pitch_deg/truth", "Scalars:scalars")
     rp = np.asarray(kin.f_rp(q_of(t[50], 0) * 1.05)[0]).ravel()
     assert vals[50][0] == pytest.approx(math.degrees(rp[1]), abs=1e-7)
-    # Reference roll in degrees at tick rate.
+    # Reference roll in degrees at shape rate.
     t, vals = column(path, "/attitude/roll_deg/reference", "Scalars:scalars")
     assert vals[10][0] == pytest.approx(math.degrees(0.1 * t[10]))
+    assert np.allclose(np.diff(t), 0.02)
     # Motors: command and measured interleaved per motor.
     t, vals = column(path, "/motors", "Scalars:scalars")
     alpha = kin.motor_matrix @ q_of(t[7], 2)
     assert np.allclose(vals[7][0::2], alpha) and np.allclose(vals[7][1::2], alpha + 0.001)
-    # Raw IMU: both timelines, the sample's own clock 10 s ahead here.
-    for c in chunks(path):
-        if c.entity_path == "/imu/1/acc" and not c.is_static:
-            rb = c.to_record_batch()
-            dt = (np.asarray(rb.column("imu_time").cast("int64")) -
-                  np.asarray(rb.column("time").cast("int64")))
-            assert np.allclose(dt, 10e9, atol=1e3)
-            assert rb.column("Scalars:scalars")[0].as_py() == [0.0, 0.1, 9.81]
-            break
-    else:
-        pytest.fail("no /imu/1/acc data")
+    # Raw IMU, one sample per tick, at the tick's time.
+    t, vals = column(path, "/imu/1/acc", "Scalars:scalars")
+    assert np.allclose(np.diff(t), 1e-3) and vals[0] == [0.0, 0.1, 9.81]
+    t, vals = column(path, "/imu/2/gyro", "Scalars:scalars")
+    assert vals[5] == pytest.approx([0.02, 0.02, math.sin(t[5])])
     # Tracking error against the reference.
     t, vals = column(path, "/errors/tracking_mm", "Scalars:scalars")
     gt = truth_of(kin, t[3])
@@ -361,7 +372,7 @@ def test_connect_streams_to_a_local_server_and_still_writes_the_file(kin, tmp_pa
         tel = session(kin, tmp_path, 300, connect=str(port))
         assert tel.url == f"rerun+http://127.0.0.1:{port}/proxy"
         assert tel.link_error == ""
-        assert rows_by_entity(tel.path)["/control/q_cmd"] == 300
+        assert rows_by_entity(tel.path)["/motors"] == 300
     finally:
         os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=10)
@@ -400,3 +411,19 @@ def test_inputs_are_copied_not_referenced(kin, tmp_path):
     assert err[0][0] == pytest.approx(1e3 * np.linalg.norm(p - gt.tip.position))
     _, qc = column(tel.path, "/control/q_cmd", "Scalars:scalars")
     assert qc[0] == [0.1] * 6
+
+
+def test_imu_samples_of_one_tick_keep_their_spacing(kin, tmp_path):
+    tel = Telemetry(tmp_path / "run", kin, ESTS)
+    qs = {e: np.zeros(6) for e in ESTS}
+    burst = (ImuSample(0, 5.000, (1.0, 0.0, 0.0), (0.0, 0.0, 9.8)),
+             ImuSample(1, 5.001, (2.0, 0.0, 0.0), (0.0, 0.0, 9.8)),
+             ImuSample(0, 5.002, (3.0, 0.0, 0.0), (0.0, 0.0, 9.8)),
+             ImuSample(7, 5.002, (4.0, 0.0, 0.0), (0.0, 0.0, 9.8)))  # no IMU 7
+    tel.tick(0.5, qs, np.zeros(6), None, None, burst, np.zeros(6), np.zeros(6), 0, 0.0, 0.0)
+    tel.close()
+    assert tel.imu_rejected == 1
+    t, vals = column(tel.path, "/imu/0/gyro", "Scalars:scalars")
+    assert np.allclose(t, [0.498, 0.5]) and [v[0] for v in vals] == [1.0, 3.0]
+    t, _ = column(tel.path, "/imu/1/gyro", "Scalars:scalars")
+    assert np.allclose(t, [0.499])
