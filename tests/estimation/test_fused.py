@@ -58,7 +58,7 @@ def simulate(kin, params, t_end, seed=0, *, q_static=None, freq=(0.05, 0.2), amp
     t = np.arange(steps) * DT
     if q_static is None:
         a = np.repeat([amp * s.max_bend / 2 for s in desc.sections], 2) * rng.uniform(0.5, 1, nq)
-        f = rng.uniform(*freq, nq)
+        f = rng.uniform(freq[0], freq[1], nq)
         ph = rng.uniform(0, 2 * np.pi, nq)
         shape = a * (np.sin(2 * np.pi * f * t[:, None] + ph) - np.sin(ph))
         q = _ramp(t, T_CAL, T_CAL + 3.0)[:, None] * shape
@@ -190,10 +190,8 @@ def test_measurement_model_matches_kinematics_and_finite_differences(kin, desc, 
         acc_rows = np.array([6 * i + 3 + r for i in range(n) for r in range(3)])
         gyro_rows = np.setdiff1d(np.arange(6 * n), acc_rows)
         np.testing.assert_allclose(jac[gyro_rows], fd[gyro_rows], atol=2e-6)
-        np.testing.assert_allclose(jac[np.ix_(acc_rows, range(nq, len(x)))],
-                                   fd[np.ix_(acc_rows, range(nq, len(x)))], atol=2e-6)
-        np.testing.assert_allclose(jac[np.ix_(acc_rows, range(nq))], fd_still[acc_rows],
-                                   atol=2e-5)
+        np.testing.assert_allclose(jac[acc_rows, nq:], fd[acc_rows, nq:], atol=2e-6)
+        np.testing.assert_allclose(jac[acc_rows, :nq], fd_still[acc_rows], atol=2e-5)
         if case == "still":
             np.testing.assert_allclose(jac, fd, atol=2e-5)
 
