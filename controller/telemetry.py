@@ -78,7 +78,8 @@ ENTITY_TREE: tuple[tuple[str, str, str, str], ...] = (
     ("world/robot/<src>", "LineStrips3D [backbone, tip trail], Boxes3D disks, Points3D tip",
      "m", "shape"),
     ("world/robot/reference", "LineStrips3D [tip trail], Points3D tip", "m", "shape"),
-    ("errors/tip_mm/<est>", "Scalars, |tip(est) - tip(truth)|", "mm", "mocap"),
+    ("errors/tip_mm/<est>", "Scalars, |tip(est) - tip(truth)|, truth interpolated", "mm",
+     "shape"),
     ("errors/tracking_mm", "Scalars, |tip(truth) - reference|", "mm", "mocap"),
     ("attitude/roll_deg/reference", "Scalars, commanded tip roll", "deg", "shape"),
     ("attitude/roll_deg/truth", "Scalars, actual tip roll", "deg", "mocap"),
@@ -666,11 +667,9 @@ class Telemetry:
         self._shape_views = (
             self._shape.out(0, (3, k)).T, self._shape.out(1, (3, self.n_disks)).T,
             self._shape.out(2, (4, self.n_disks)).T, self._shape.res[3], self._shape.res[4])
-        # All estimators' tips in one call; q_last[e] are views into its input.
-        self._fast_tips = FastFunction(kin.f_tip.map(len(names)))
-        qin = self._fast_tips.args[0]
-        self._q_last = {e: qin[k * self.n_q : (k + 1) * self.n_q] for k, e in enumerate(names)}
-        self._q_pairs = tuple(self._q_last.items())
+        # The last two truth tips (t [s], x, y, z [m]), to interpolate to a frame's time.
+        self._gt_last: tuple[float, float, float, float] | None = None
+        self._gt_prev: tuple[float, float, float, float] | None = None
         self._tip_ref = np.zeros(3)
         self._have_tip_ref = False
         self._rp_ref = np.zeros(2)
@@ -697,11 +696,9 @@ class Telemetry:
             for i in range(self.n_imus)]
         # Slow groups, sent every SLOW_BATCHES batches.
         self._g_status = _ScalarGroup(slow, 1, [_ScalarEntity("health/qp_status", ar(1), 1.0)])
-        self._g_truth = _ScalarGroup(slow, ne + 2, [
-            *[_ScalarEntity(f"errors/tip_mm/{e}", np.array([k]), 1e3)
-              for k, e in enumerate(self.estimators)],
-            _ScalarEntity("attitude/roll_deg/truth", np.array([ne]), _RAD2DEG),
-            _ScalarEntity("attitude/pitch_deg/truth", np.array([ne + 1]), _RAD2DEG)])
+        self._g_truth = _ScalarGroup(slow, 2, [
+            _ScalarEntity("attitude/roll_deg/truth", np.array([0]), _RAD2DEG),
+            _ScalarEntity("attitude/pitch_deg/truth", np.array([1]), _RAD2DEG)])
         self._g_track = _ScalarGroup(slow, 1, [_ScalarEntity("errors/tracking_mm", ar(1), 1e3)])
         cap = int(math.ceil(slow * self.shape_hz / self.rate_hz)) + 2
         # At shape rate: q_cmd | roll per estimator | pitch per estimator.
@@ -709,6 +706,9 @@ class Telemetry:
             _ScalarEntity("control/q_cmd", ar(n_q), 1.0),
             _ScalarEntity("attitude/roll_deg/estimates", ar(n_q, n_q + ne), _RAD2DEG),
             _ScalarEntity("attitude/pitch_deg/estimates", ar(n_q + ne, n_q + 2 * ne), _RAD2DEG)])
+        self._g_err = _ScalarGroup(cap, ne, [
+            _ScalarEntity(f"errors/tip_mm/{e}", np.array([k]), 1e3)
+            for k, e in enumerate(self.estimators)])
         self._g_rp_ref = _ScalarGroup(cap, 2, [
             _ScalarEntity("attitude/roll_deg/reference", np.array([0]), _RAD2DEG),
             _ScalarEntity("attitude/pitch_deg/reference", np.array([1]), _RAD2DEG)])
@@ -720,7 +720,8 @@ class Telemetry:
         self._g_ref_shape = _ShapeGroup("reference", cap, 0, 0, trail)
         self._fast_groups: list[_ScalarGroup | _ShapeGroup] = [self._g_tick, *self._g_imu]
         self._slow_groups: list[_ScalarGroup | _ShapeGroup] = [
-            self._g_status, self._g_truth, self._g_track, self._g_frame, self._g_rp_ref,
+            self._g_status, self._g_truth, self._g_track, self._g_frame, self._g_err,
+            self._g_rp_ref,
             *self._g_shape.values(), self._g_truth_shape, self._g_ref_shape]
 
     def _log_static(self) -> None:
@@ -797,7 +798,7 @@ class Telemetry:
 
         Args:
             t: Reference time [s].
-            q: Per estimator, its configuration (2n,) [rad] (copied).
+            q: Per estimator, its configuration (2n,) [rad] (read during the call only).
             q_cmd: Commanded configuration (2n,) [rad].
             tip_ref: Reference tip position (3,) [m], or None.
             rp_ref: Reference tip roll/pitch (2,) [rad], or None.
@@ -824,12 +825,6 @@ class Telemetry:
         row[2 * m] = qp_solve_s
         row[2 * m + 1] = tick_s
         g.n = i + 1
-        try:
-            for e, q_e in self._q_pairs:
-                q_e[:] = q[e]
-        except KeyError as exc:
-            raise DataError(f"telemetry: tick() got no q for estimator {exc}; "
-                            f"expected {list(self.estimators)}") from None
         if qp_status != self._qp_status:
             self._status_change(t, float(qp_status))
         self._last_t = t
@@ -855,7 +850,11 @@ class Telemetry:
                     grp.flush(self)
         if t - self._last_shape_t >= self._shape_dt - _EPS_T:
             self._last_shape_t = t
-            self._frame(t, q_cmd, rp_ref)
+            try:
+                self._frame(t, q, q_cmd, rp_ref)
+            except KeyError as exc:
+                raise DataError(f"telemetry: tick() got no q for estimator {exc}; "
+                                f"expected {list(self.estimators)}") from None
         self.ticks += 1
         if g.n == g.capacity:
             self._batch()
@@ -875,8 +874,27 @@ class Telemetry:
         if g.n >= g.capacity - 1:
             g.flush(self)
 
-    def _frame(self, t: float, q_cmd: Array, rp_ref: Array | None) -> None:
-        """One shape frame: estimators' shapes, tips and roll/pitch; command; reference."""
+    def _truth_at(self, t: float) -> tuple[float, float, float] | None:
+        """The truth tip [m] at ``t``, from the last two samples.
+
+        Linear interpolation, or extrapolation by at most two sample periods;
+        None without a recent enough sample.
+        """
+        last, prev = self._gt_last, self._gt_prev
+        if last is None:
+            return None
+        if prev is None or last[0] <= prev[0]:
+            return (last[1], last[2], last[3]) if abs(t - last[0]) < 0.05 else None
+        period = last[0] - prev[0]
+        if not -period <= t - last[0] <= 2.0 * period:
+            return None
+        a = (t - last[0]) / period
+        return (last[1] + a * (last[1] - prev[1]), last[2] + a * (last[2] - prev[2]),
+                last[3] + a * (last[3] - prev[3]))
+
+    def _frame(self, t: float, q: Mapping[str, Array], q_cmd: Array,
+               rp_ref: Array | None) -> None:
+        """One shape frame: shapes, tips, roll/pitch, tip errors, command, reference."""
         fast = self._shape
         bb, cen, qt, tip, rp = self._shape_views
         ga = self._g_frame
@@ -886,8 +904,11 @@ class Telemetry:
         ga.t[ia] = t
         arow = ga.data[ia]
         arow[:n_q] = q_cmd
+        truth = self._truth_at(t)
+        ge = self._g_err
+        erow = ge.data[ge.n]
         for k, e in enumerate(self.estimators):
-            fast(self._q_last[e])
+            fast(q[e])
             g = self._g_shape[e]
             i = g.add(t, tip)
             g.backbone[i] = bb
@@ -895,11 +916,19 @@ class Telemetry:
             g.quats[i] = qt
             arow[n_q + k] = rp[0]
             arow[n_q + ne + k] = rp[1]
+            if truth is not None:
+                erow[k] = math.sqrt((tip[0] - truth[0]) ** 2 + (tip[1] - truth[1]) ** 2
+                                    + (tip[2] - truth[2]) ** 2)
             if g.n == g.capacity:
                 g.flush(self)
         ga.n = ia + 1
         if ga.n == ga.capacity:
             ga.flush(self)
+        if truth is not None:
+            ge.t[ge.n] = t
+            ge.n += 1
+            if ge.n == ge.capacity:
+                ge.flush(self)
         self.shape_frames += 1
         if rp_ref is not None:
             gr = self._g_rp_ref
@@ -915,10 +944,12 @@ class Telemetry:
                 gs.flush(self)
 
     def truth(self, gt: GroundTruth, t_ref: float) -> None:
-        """Record one motion-capture sample: errors at mocap rate, shapes at ``shape_hz``.
+        """Record one motion-capture sample: attitude and tracking error at mocap rate.
 
-        Tip errors compare each estimator's ``q`` of the latest tick with this
-        sample; the tracking error compares it with the latest reference tip.
+        The tracking error compares the sample with the latest reference tip.
+        The truth shape is recorded at ``shape_hz``. Estimators' tip errors are
+        computed at each shape frame, against the truth tip interpolated (or
+        extrapolated by at most two samples) to the frame's time.
 
         Args:
             gt: The sample (tip and disk poses in the base frame).
@@ -932,18 +963,15 @@ class Telemetry:
             raise DataError("telemetry: truth() after close()")
         p = gt.tip.position
         px, py, pz = float(p[0]), float(p[1]), float(p[2])
+        self._gt_prev = self._gt_last
+        self._gt_last = (t_ref, px, py, pz)
         g = self._g_truth
         i = g.n
         g.t[i] = t_ref
         row = g.data[i]
-        est = self._fast_tips()[0].tolist()  # x0 y0 z0 x1 ... : plain floats are cheaper
-        ne = len(self.estimators)
-        for k in range(ne):
-            row[k] = math.sqrt((est[3 * k] - px) ** 2 + (est[3 * k + 1] - py) ** 2
-                               + (est[3 * k + 2] - pz) ** 2)
         w, x, y, z = gt.tip.quat
-        row[ne] = math.atan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
-        row[ne + 1] = math.asin(max(-1.0, min(1.0, -2 * (x * z - w * y))))
+        row[0] = math.atan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+        row[1] = math.asin(max(-1.0, min(1.0, -2 * (x * z - w * y))))
         g.n = i + 1
         if g.n == g.capacity:
             g.flush(self)

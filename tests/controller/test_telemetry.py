@@ -148,7 +148,7 @@ def test_entities_are_batched_one_chunk_per_batch(recorded):
     assert chunk_rows(recorded.path, "/imu/2/gyro") == [100] * 30
     # Slow entities: one chunk every SLOW_BATCHES batches.
     slow = 100 * T.SLOW_BATCHES
-    assert chunk_rows(recorded.path, "/errors/tip_mm/paper") == [slow // MOCAP_EVERY] * (
+    assert chunk_rows(recorded.path, "/attitude/roll_deg/truth") == [slow // MOCAP_EVERY] * (
         3000 // slow)
     assert chunk_rows(recorded.path, "/world/robot/paper") == [slow // 20] * (3000 // slow)
     n_fast = 2 + 2 * 3  # motors, health/time_s, gyro and acc of 3 IMUs
@@ -222,18 +222,24 @@ def test_close_twice_keeps_a_partial_batch(kin, tmp_path):
 def test_close_without_a_full_batch_keeps_everything(kin, tmp_path):
     tel = session(kin, tmp_path, 37, t0=0.0)
     rows = rows_by_entity(tel.path)
-    assert rows["/motors"] == 37 and rows["/errors/tip_mm/paper"] == 10
+    assert rows["/motors"] == 37 and rows["/attitude/roll_deg/truth"] == 10
+    assert rows["/errors/tip_mm/paper"] == 1  # at t = 0.02; at t = 0 there was no truth yet
     assert rows["/world/robot/paper"] == 2 and rows["/control/q_cmd"] == 2  # t = 0, 0.02
 
 
 def test_recorded_values(recorded, kin):
     path = recorded.path
-    # Tip error per estimator in mm, against the truth at the same sample.
+    # Tip error per estimator in mm at each shape frame, against the truth extrapolated from
+    # the two latest samples (4 and 8 ticks before the frame; a frame's own sample comes after).
     t, vals = column(path, "/errors/tip_mm/tendon", "Scalars:scalars")
-    for i in (0, 100, len(t) - 1):
-        gt = truth_of(kin, t[i])
+    assert np.allclose(np.diff(t), 0.02)
+    for i in (0, 50, len(t) - 1):
+        p1 = np.asarray(truth_of(kin, t[i] - 0.004).tip.position)
+        p0 = np.asarray(truth_of(kin, t[i] - 0.008).tip.position)
         p, _ = kin.tip(q_of(t[i], 0))
-        assert vals[i][0] == pytest.approx(1e3 * np.linalg.norm(p - gt.tip.position), abs=1e-9)
+        assert vals[i][0] == pytest.approx(1e3 * np.linalg.norm(p - (2 * p1 - p0)), abs=1e-6)
+        exact = 1e3 * np.linalg.norm(p - truth_of(kin, t[i]).tip.position)
+        assert vals[i][0] == pytest.approx(exact, abs=0.01)  # interpolation error << 0.01 mm
     # Truth roll/pitch in degrees, as Kinematics.f_rp defines them.
     t, vals = column(path, "/attitude/pitch_deg/truth", "Scalars:scalars")
     rp = np.asarray(kin.f_rp(q_of(t[50], 0) * 1.05)[0]).ravel()
@@ -399,18 +405,22 @@ def test_inputs_are_copied_not_referenced(kin, tmp_path):
     qa = {e: q_of(0.3, j) for j, e in enumerate(ESTS)}
     expected = qa["paper"].copy()
     q_cmd = np.full(6, 0.1)
-    tel.tick(0.0, qa, q_cmd, None, None, (), np.zeros(6), np.zeros(6), 0, 0.0, 0.0)
-    for v in qa.values():
+    motors = np.full(6, 0.2)
+    tip_ref = np.array([0.0, 0.0, 0.4])
+    tel.tick(0.0, qa, q_cmd, tip_ref, None, (), motors, motors, 0, 0.0, 0.0)
+    for v in (*qa.values(), q_cmd, motors, tip_ref):
         v[:] = 0.0  # the caller reuses its buffers
-    q_cmd[:] = 0.0
     gt = truth_of(kin, 0.3)
     tel.truth(gt, 0.0)
     tel.close()
-    _, err = column(tel.path, "/errors/tip_mm/paper", "Scalars:scalars")
-    p, _ = kin.tip(expected)
-    assert err[0][0] == pytest.approx(1e3 * np.linalg.norm(p - gt.tip.position))
+    _, tips = column(tel.path, "/world/robot/paper", "Points3D:positions")
+    assert np.allclose(tips[0][0], kin.tip(expected)[0], atol=1e-6)
     _, qc = column(tel.path, "/control/q_cmd", "Scalars:scalars")
     assert qc[0] == [0.1] * 6
+    _, mv = column(tel.path, "/motors", "Scalars:scalars")
+    assert mv[0] == [0.2] * 12
+    _, tr = column(tel.path, "/errors/tracking_mm", "Scalars:scalars")
+    assert tr[0][0] == pytest.approx(1e3 * np.linalg.norm(gt.tip.position - np.array([0, 0, 0.4])))
 
 
 def test_imu_samples_of_one_tick_keep_their_spacing(kin, tmp_path):
