@@ -86,8 +86,10 @@ class FusedParams:
     """Noise model and robust-weighting settings of the fused estimator.
 
     Defaults suit the ICM-42688-P model of the simulated plant at 1 kHz: the
-    white noise of the datasheet inflated for what the model leaves out
-    (scale/cross-axis errors, torsion, the disk's linear acceleration).
+    datasheet's white noise (1.5e-3 rad/s, 0.022 m/s^2 per sample) inflated
+    for what the model leaves out (scale and cross-axis errors, torsion, the
+    IMU's lever arm, mounting-calibration error). They are not tuned on the
+    plant yet.
 
     Attributes:
         sigma_gyro: Gyro noise per sample [rad/s].
@@ -95,7 +97,9 @@ class FusedParams:
         sigma_jerk: White-jerk density of the constant-acceleration model,
             per q entry [rad/s^3/sqrt(Hz)].
         sigma_bias_walk: Gyro bias random-walk density [rad/s/sqrt(s)].
-        sigma_tendon_prior: Standard deviation of the tendon prior per update [rad].
+        sigma_tendon_prior: Standard deviation of the tendon prior on each q
+            entry per update [rad] (applied one entry per update in turn, with
+            the variance scaled to give the same information).
         huber_k: Mahalanobis distance of an accelerometer block beyond which
             its noise is inflated by d / k [-] (3.37 = chi-square(3) 99 %).
         sigma_acc_norm: Scale of the specific-force-norm inflation [m/s^2].
