@@ -6,13 +6,12 @@ and documented in ``docs/telemetry.md``; :data:`ENTITY_TREE` lists it in code.
 Cost model (rerun-sdk 0.41, measured in ``bench/telemetry_cost.py``): one
 ``rr.log`` costs tens of microseconds, and so does every chunk sent, whatever
 its size, so nothing is logged per tick and chunks are few. Every value goes
-into a preallocated numpy buffer. Every ``batch_ticks`` ticks each tick-rate
-entity (motors, raw IMU, timing) is sent once with ``send_columns``; the
-slower entities (motion-capture errors and attitude, shapes and tips, roll and
-pitch, the command) every ``SLOW_BATCHES`` batches. Shapes are computed at no
-more than ``shape_hz`` by one compiled CasADi function per estimator. Arrow
-arrays are built directly from copies of the buffers, so the buffers are
-reused at once.
+into a preallocated numpy buffer. Every ``batch_ticks`` ticks the motors and
+the timing are sent once each with ``send_columns``; everything else (raw IMU,
+errors, attitude, shapes and tips, the command) every ``SLOW_BATCHES`` batches.
+Shapes are computed at no more than ``shape_hz`` by one compiled CasADi
+function per estimator. Arrow arrays are built directly from copies of the
+buffers, so the buffers are reused at once.
 
 Timeline ``time`` is the reference time [s] given by the control loop (negative
 during calibration and settling). Values are SI unless the entity name says
@@ -111,18 +110,25 @@ _REF_COLOR = (230, 30, 30)
 
 
 # Arrow plumbing -------------------------------------------------------------------
+_F64 = pa.float64()
+_F32 = pa.float32()
+_NS = pa.duration("ns")
+
+
 class _Descr(NamedTuple):
-    """A rerun component descriptor and the arrow type of one instance."""
+    """A rerun component descriptor, the arrow type of one instance, and of a row."""
 
     descriptor: Any
     item_type: pa.DataType
+    row_type: pa.DataType
 
 
 def _describe(cols: Iterable[Any], component: str) -> _Descr:
     for c in cols:
         d = c.component_descriptor()
         if d.component == component:
-            return _Descr(d, c.as_arrow_array().type.value_type)
+            t = c.as_arrow_array().type
+            return _Descr(d, t.value_type, t)
     raise LookupError(component)  # only if rerun renamed a component
 
 
@@ -139,22 +145,18 @@ def _components() -> dict[str, _Descr]:
     }
 
 
-_OFFSETS: dict[int, NDArray[np.int32]] = {}
+_OFFSETS: dict[int, tuple[int, pa.Buffer]] = {}
 
 
 def _offsets(step: int, n: int) -> pa.Buffer:
     """Arrow offsets 0, step, 2 step, ... (at least n + 1 of them), cached (read-only)."""
-    a = _OFFSETS.get(step)
-    if a is None or len(a) < n + 1:
+    hit = _OFFSETS.get(step)
+    if hit is None or hit[0] < n + 1:
         a = np.arange(0, step * max(2 * n + 1, 1025), step, dtype=np.int32)
         a.flags.writeable = False
-        _OFFSETS[step] = a
-    return pa.py_buffer(a)
-
-
-def _buf(a: NDArray[Any]) -> pa.Buffer:
-    """An arrow buffer over a fresh, contiguous numpy array (kept alive by arrow)."""
-    return pa.py_buffer(np.ascontiguousarray(a))
+        hit = (len(a), pa.py_buffer(a))
+        _OFFSETS[step] = hit
+    return hit[1]
 
 
 class _Column(rr.ComponentColumn):
@@ -164,11 +166,10 @@ class _Column(rr.ComponentColumn):
     microseconds per column, which is most of a batch otherwise.
     """
 
-    def __init__(self, d: _Descr, rows: int, per_row: pa.Buffer | int, values: pa.Array) -> None:
+    def __init__(self, d: _Descr, rows: int, per_row: int, values: pa.Array) -> None:
         # Deliberately not calling super().__init__: the arrow array is final.
         self.descriptor = d.descriptor
-        offs = _offsets(per_row, rows) if isinstance(per_row, int) else per_row
-        self._array = pa.Array.from_buffers(pa.list_(d.item_type), rows, [None, offs],
+        self._array = pa.Array.from_buffers(d.row_type, rows, [None, _offsets(per_row, rows)],
                                             children=[values])
 
     def as_arrow_array(self) -> pa.Array:
@@ -176,31 +177,31 @@ class _Column(rr.ComponentColumn):
 
 
 def _scalars(d: _Descr, values: Array) -> _Column:
-    """Rows of k scalars (n, k), a fresh float64 array."""
+    """Rows of k scalars (n, k), a fresh float64 array (kept alive by arrow)."""
     n, k = values.shape
-    flat = pa.Array.from_buffers(pa.float64(), n * k, [None, _buf(values)])
-    return _Column(d, n, k, flat)
+    v = np.ascontiguousarray(values)  # fancy indexing may hand back Fortran order
+    return _Column(d, n, k, pa.Array.from_buffers(_F64, n * k, [None, pa.py_buffer(v)]))
 
 
-def _vectors(d: _Descr, values: NDArray[Any]) -> pa.Array:
-    """Fixed-size vectors (..., w) as one arrow array of float32 vectors."""
-    v = np.ascontiguousarray(values, dtype=np.float32)
-    w = v.shape[-1]
-    flat = pa.Array.from_buffers(pa.float32(), v.size, [None, _buf(v)])
-    return pa.Array.from_buffers(d.item_type, v.size // w, [None], children=[flat])
+def _vectors(item_type: pa.DataType, values: NDArray[Any]) -> pa.Array:
+    """Fixed-size vectors (..., w) as one arrow array of float32 vectors (a copy)."""
+    v = values.astype(np.float32, order="C")  # always a fresh array: arrow keeps it
+    flat = pa.Array.from_buffers(_F32, v.size, [None, pa.py_buffer(v)])
+    return pa.Array.from_buffers(item_type, v.size // v.shape[-1], [None], children=[flat])
 
 
 def _instances(d: _Descr, values: NDArray[Any]) -> _Column:
     """(n, N, w): n rows of N vectors each (points, box centres, quaternions)."""
-    return _Column(d, values.shape[0], values.shape[1], _vectors(d, values))
+    return _Column(d, values.shape[0], values.shape[1], _vectors(d.item_type, values))
 
 
 def _strips(d: _Descr, points: NDArray[Any], point_offsets: NDArray[np.int32],
             per_row: int) -> _Column:
     """``per_row`` line strips per row; strip s is points[point_offsets[s]:point_offsets[s + 1]]."""
-    vec = _vectors(_Descr(d.descriptor, d.item_type.value_type), points)
+    vec = _vectors(d.item_type.value_type, points)
     n = len(point_offsets) - 1
-    strips = pa.Array.from_buffers(d.item_type, n, [None, _buf(point_offsets)], children=[vec])
+    strips = pa.Array.from_buffers(d.item_type, n, [None, pa.py_buffer(point_offsets)],
+                                   children=[vec])
     return _Column(d, n // per_row, per_row, strips)
 
 
@@ -212,7 +213,7 @@ class _Times:
     def __init__(self, name: str, seconds: Array) -> None:
         self.name = name
         ns = np.rint(seconds * 1e9).astype(np.int64)
-        self.array = pa.Array.from_buffers(pa.duration("ns"), len(ns), [None, pa.py_buffer(ns)])
+        self.array = pa.Array.from_buffers(_NS, len(ns), [None, pa.py_buffer(ns)])
 
     def timeline_name(self) -> str:
         return self.name
@@ -563,11 +564,10 @@ class Telemetry:
     """Everything a run shows in the rerun viewer, written to ``run_dir/recording.rrd``.
 
     Two cadences keep the number of rerun chunks (each costs tens of
-    microseconds whatever its size) low: tick-rate entities (motors, raw IMU,
-    timing) are sent every ``batch_ticks`` ticks; slower ones (motion-capture
-    errors and attitude, shapes, roll/pitch, the command) every
-    ``SLOW_BATCHES * batch_ticks`` ticks, so each of their chunks holds ten
-    frames or more. :meth:`close` and :meth:`flush` send everything.
+    microseconds whatever its size) low: the motors and the timing are sent
+    every ``batch_ticks`` ticks; everything else (raw IMU, errors, attitude,
+    shapes and tips, the command) every ``SLOW_BATCHES * batch_ticks`` ticks.
+    :meth:`close` and :meth:`flush` send everything.
 
     Args:
         run_dir: The run directory (created if missing).
@@ -575,7 +575,7 @@ class Telemetry:
         estimators: Estimator names, in display order (entity-path safe).
         rate_hz: Control rate, to size the buffers [Hz].
         shape_hz: Largest rate of the 3-D shapes [Hz].
-        batch_ticks: Ticks per batch of the tick-rate entities [-].
+        batch_ticks: Ticks per batch of the motors and timing entities [-].
         spawn: Start a viewer on 127.0.0.1 and stream to it.
         connect: Stream to a running viewer (loopback URL or port, see
             :func:`loopback_url`), or None.
@@ -689,12 +689,12 @@ class Telemetry:
         self._g_tick = _ScalarGroup(b, 2 * m + 2, [
             _ScalarEntity("motors", interleaved, 1.0),
             _ScalarEntity("health/time_s", ar(2 * m, 2 * m + 2), 1.0)])
-        # IMU samples may come several per tick: room for 4 per tick, sent early if full.
+        # Slow groups, sent every SLOW_BATCHES batches. Raw IMU samples may come several per
+        # tick: room for 2 per tick, sent early if full.
         self._g_imu = [
-            _ScalarGroup(4 * b, 6, [_ScalarEntity(f"imu/{i}/gyro", ar(3), 1.0),
+            _ScalarGroup(2 * slow, 6, [_ScalarEntity(f"imu/{i}/gyro", ar(3), 1.0),
                                     _ScalarEntity(f"imu/{i}/acc", ar(3, 6), 1.0)])
             for i in range(self.n_imus)]
-        # Slow groups, sent every SLOW_BATCHES batches.
         self._g_status = _ScalarGroup(slow, 1, [_ScalarEntity("health/qp_status", ar(1), 1.0)])
         self._g_truth = _ScalarGroup(slow, 2, [
             _ScalarEntity("attitude/roll_deg/truth", np.array([0]), _RAD2DEG),
@@ -718,8 +718,8 @@ class Telemetry:
         self._g_shape = {e: _ShapeGroup(e, cap, k, self.n_disks, trail) for e in self.estimators}
         self._g_truth_shape = _ShapeGroup("truth", cap, 1 + self.n_disks, self.n_disks, trail)
         self._g_ref_shape = _ShapeGroup("reference", cap, 0, 0, trail)
-        self._fast_groups: list[_ScalarGroup | _ShapeGroup] = [self._g_tick, *self._g_imu]
-        self._slow_groups: list[_ScalarGroup | _ShapeGroup] = [
+        self._fast_groups: list[_ScalarGroup | _ShapeGroup] = [self._g_tick]
+        self._slow_groups: list[_ScalarGroup | _ShapeGroup] = [*self._g_imu,
             self._g_status, self._g_truth, self._g_track, self._g_frame, self._g_err,
             self._g_rp_ref,
             *self._g_shape.values(), self._g_truth_shape, self._g_ref_shape]

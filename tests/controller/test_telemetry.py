@@ -143,16 +143,16 @@ def chunk_rows(path: Path, entity: str) -> list[int]:
 
 
 def test_entities_are_batched_one_chunk_per_batch(recorded):
-    # Tick-rate entities: one chunk of batch_ticks rows per batch, nothing per tick.
+    # Motors and timing: one chunk of batch_ticks rows per batch, nothing per tick.
     assert chunk_rows(recorded.path, "/motors") == [100] * 30
-    assert chunk_rows(recorded.path, "/imu/2/gyro") == [100] * 30
-    # Slow entities: one chunk every SLOW_BATCHES batches.
+    assert chunk_rows(recorded.path, "/health/time_s") == [100] * 30
+    # Everything else: one chunk every SLOW_BATCHES batches.
     slow = 100 * T.SLOW_BATCHES
+    assert chunk_rows(recorded.path, "/imu/2/gyro") == [slow] * (3000 // slow)
     assert chunk_rows(recorded.path, "/attitude/roll_deg/truth") == [slow // MOCAP_EVERY] * (
         3000 // slow)
     assert chunk_rows(recorded.path, "/world/robot/paper") == [slow // 20] * (3000 // slow)
-    n_fast = 2 + 2 * 3  # motors, health/time_s, gyro and acc of 3 IMUs
-    assert recorded.sends <= 30 * n_fast + 3000 // slow * 20
+    assert recorded.sends <= 30 * 2 + 3000 // slow * 25
 
 
 def test_qp_status_is_recorded_as_steps(recorded):
