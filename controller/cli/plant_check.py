@@ -23,9 +23,11 @@ writes as JSON with ``--json``):
 - ``real_time_factor``: simulated / wall time of the plant with IMU model and
   motion capture, written at the control rate (1 kHz by default) with a
   moving command. Target: >= 10.
-- ``timestep_study``: the same bend manoeuvre at the configured timestep,
-  at a 4x smaller one, and at 2x the configured one (control rate halved);
-  tip RMS difference along the motion and at rest against the 4x smaller step.
+- ``timestep_study``: the same bend manoeuvre (every section swinging to
+  0.7 of its bend limit, then held) at 1/4, 1/2, 1 and 2 times the
+  configured timestep (control rate halved for the last, since one write
+  needs at least one step); tip RMS difference along the motion and at rest
+  against the 1/4 step.
 """
 
 from __future__ import annotations
@@ -187,7 +189,6 @@ def payload_sag(desc: RobotDescription, cfg: SimConfig, seed: int, max_settle: f
     """Sag and tendon-model error in a fixed bent pose as the payload grows."""
     kin = Kinematics(desc)
     q = np.zeros(desc.n_q)
-    q[0::2] = SAG_BEND
     for i, sec in enumerate(desc.sections):
         q[2 * i] = min(SAG_BEND, 0.9 * sec.max_bend)
     m = kin.motor_matrix
@@ -250,7 +251,7 @@ def real_time_factor(desc: RobotDescription, cfg: SimConfig, seconds: float,
 
 def timestep_study(desc: RobotDescription, cfg: SimConfig, seed: int,
                    seconds: float = 3.0) -> list[dict[str, Any]]:
-    """The manoeuvre at dt, dt/4 and 2 dt: tip differences against dt/4."""
+    """The manoeuvre at dt/4, dt/2, dt and 2 dt: tip differences against dt/4."""
     kin = Kinematics(desc)
     alpha_of = _manoeuvre(desc, kin)
     dt0 = cfg.integration.timestep
@@ -282,7 +283,7 @@ def timestep_study(desc: RobotDescription, cfg: SimConfig, seed: int,
     if ref is None:
         raise SimulationError(f"timestep study: the plant diverged at dt = {dt0 / 4:g} s")
     out = []
-    for dt in (dt0 / 4.0, dt0, 2.0 * dt0):
+    for dt in (dt0 / 4.0, dt0 / 2.0, dt0, 2.0 * dt0):
         res = run(dt)
         entry: dict[str, Any] = {"timestep": dt, "stable": res is not None}
         if res is not None:

@@ -98,7 +98,7 @@ class TendonSim:
 
     axial_stiffness: float = 5000.0
     lead_length: float = 0.05
-    pretension: float = 15.0
+    pretension: float = 20.0
     max_tension: float = 100.0
     frictionloss: float = 1.0
     friction_model: str = "elastoplastic"

@@ -126,7 +126,7 @@ class RodRelaxer:
         timestep: MuJoCo step [s].
     """
 
-    def __init__(self, rod: RodSpec, segments: int = 30, timestep: float = 1e-3) -> None:
+    def __init__(self, rod: RodSpec, segments: int = 20, timestep: float = 1e-3) -> None:
         if segments % 2:
             raise DataError(f"segments must be even (mid-length node), got {segments}")
         self.rod = rod
@@ -180,7 +180,7 @@ class RodRelaxer:
 
 
 def sorosim_check(data_dir: str | Path = DEFAULT_DATA, n_shapes: int | None = None,
-                  segments: int = 30) -> dict[str, dict[str, float]]:
+                  segments: int = 20) -> dict[str, dict[str, float]]:
     """Tip error of the rod model against the SoRoSim reference, per rod.
 
     Args:

@@ -33,7 +33,7 @@ def test_short_plant_check_writes_the_json_keys(tmp_path, capsys):
         assert res["imu"][k] > 0.0
     assert res["real_time_factor"] > 0.0
     study = res["timestep_study"]
-    assert [e["timestep"] for e in study] == [0.00025, 0.001, 0.002]
+    assert [e["timestep"] for e in study] == [0.00025, 0.0005, 0.001, 0.002]
     assert study[0]["tip_rms_diff_mm"] == 0.0
     table = capsys.readouterr().out
     assert "pcc_agreement.median_tip_error_mm" in table and "real_time_factor" in table
