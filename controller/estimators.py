@@ -5,7 +5,9 @@ Every run (and every replay) compares them on identical data:
 - ``tendon``: q = M^-1 alpha from the motor encoders (the conventional method);
 - ``paper``: the seed paper's EKF per IMU (Algorithm 1 as published), then
   theta/phi from adjacent disks;
-- ``tdcr``: our single-IMU filter per IMU, then the same multi-IMU step.
+- ``tdcr``: our single-IMU filter per IMU, then the same multi-IMU step;
+- ``fused``: one PCC-constrained filter over all IMUs with gyro-bias states and
+  a weak tendon prior (:mod:`estimation.fused`).
 
 The bank calibrates both multi-IMU steps from the straight static window at
 start-up (mean accelerometer reading per IMU and the filters' orientations).
@@ -16,7 +18,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from estimation.fused import FusedEstimator, frame_arrays
 from estimation.imu_ekf import PaperEkf, TdcrFilter
+from estimation.kinematics import Kinematics
 from estimation.multi_imu import MultiImuShape
 from estimation.tendon import TendonEstimator
 from hardware.description import RobotDescription
@@ -25,7 +29,7 @@ from hardware.messages import SensorFrame
 Array = NDArray[np.float64]
 
 #: Estimator names, in report order.
-ESTIMATORS = ("tendon", "paper", "tdcr")
+ESTIMATORS = ("tendon", "paper", "tdcr", "fused")
 
 
 class EstimatorBank:
@@ -33,8 +37,8 @@ class EstimatorBank:
 
     Args:
         desc: Robot description.
-        motor_matrix: alpha = M q [rad/rad].
-        rate_hz: Nominal IMU rate, for the first sample's dt [Hz].
+        kin: Its kinematics (motor map, and the fused estimator's model).
+        rate_hz: Control rate: one sensor frame per period [Hz].
 
     Attributes:
         q: Latest q (2n,) [rad] per estimator name (views, updated in place).
@@ -44,14 +48,19 @@ class EstimatorBank:
         imu_frames_dropped: Samples the robot reported lost [-].
     """
 
-    def __init__(self, desc: RobotDescription, motor_matrix: Array, rate_hz: float) -> None:
+    def __init__(self, desc: RobotDescription, kin: Kinematics, rate_hz: float) -> None:
         n = desc.n_imus
         self.n = n
         self.paper_filters = [PaperEkf() for _ in range(n)]
         self.tdcr_filters = [TdcrFilter() for _ in range(n)]
         self.paper_shape = MultiImuShape(n, desc.gravity_in_base)
         self.tdcr_shape = MultiImuShape(n, desc.gravity_in_base)
-        self.tendon = TendonEstimator(motor_matrix)
+        self.tendon = TendonEstimator(kin.motor_matrix)
+        self.fused = FusedEstimator(desc, kin)
+        self._gyro = np.zeros((n, 3))
+        self._acc = np.zeros((n, 3))
+        self._valid = np.zeros(n, dtype=bool)
+        self._gyro_sum = np.zeros((n, 3))
         self._quats_paper = np.zeros((n, 4))
         self._quats_tdcr = np.zeros((n, 4))
         self._last_t = np.full(n, np.nan)
@@ -62,8 +71,10 @@ class EstimatorBank:
             "tendon": self.tendon.q,
             "paper": self.paper_shape.q,
             "tdcr": self.tdcr_shape.q,
+            "fused": self.fused.q,
         }
         self.calibrated = False
+        self._alpha_last = np.zeros(desc.n_motors)
         self.samples_rejected = 0
         self.samples_used = 0
         self.imu_frames_dropped = 0
@@ -91,11 +102,15 @@ class EstimatorBank:
             self.samples_used += 1
             if collect_calibration:
                 self._acc_sum[i] += s.acc
+                self._gyro_sum[i] += s.gyro
                 self._acc_count[i] += 1
         self.imu_frames_dropped += frame.dropped
         self.tendon.update(frame.motor_angles)
+        self._alpha_last = frame.motor_angles
         if self.calibrated:
             self._shapes()
+            frame_arrays(frame, self._gyro, self._acc, self._valid)
+            self.fused.update(self._gyro, self._acc, self._valid, self._dt0, frame.motor_angles)
 
     def _shapes(self) -> None:
         qp, qt = self._quats_paper, self._quats_tdcr
@@ -117,10 +132,12 @@ class EstimatorBank:
             if self._acc_count[i] == 0:
                 raise TdcrError(f"IMU {i} gave no valid sample during the calibration window")
         mean_acc = self._acc_sum / self._acc_count[:, None]
+        mean_gyro = self._gyro_sum / self._acc_count[:, None]
         for i in range(self.n):
             self._quats_paper[i] = self.paper_filters[i]._q
             self._quats_tdcr[i] = self.tdcr_filters[i]._q
         self.paper_shape.calibrate(self._quats_paper, mean_acc)
         self.tdcr_shape.calibrate(self._quats_tdcr, mean_acc)
+        self.fused.calibrate(mean_acc, mean_gyro, self._alpha_last)
         self.calibrated = True
         self._shapes()

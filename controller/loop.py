@@ -159,7 +159,7 @@ class ControlLoop:
         self.sink = sink
         self.dt = 1.0 / exp.controller.rate_hz
         self.m = kin.motor_matrix
-        self.bank = EstimatorBank(self.desc, self.m, exp.controller.rate_hz)
+        self.bank = EstimatorBank(self.desc, kin, exp.controller.rate_hz)
         self.ik = build_ik(kin, exp.ik, self.dt, reference.kind)
         mot = self.desc.motors
         n_m = self.desc.n_motors

@@ -31,7 +31,7 @@ def make(desc, raw, **robot_kw):
     return exp, kin, ref, robot
 
 
-@pytest.mark.parametrize("feedback", ["paper", "tdcr", "tendon"])
+@pytest.mark.parametrize("feedback", ["paper", "tdcr", "fused", "tendon"])
 def test_closed_loop_tracks_a_circle_on_an_exact_robot(desc, feedback):
     raw = json.loads(json.dumps(CIRCLE))
     raw["controller"]["feedback"] = feedback
@@ -43,7 +43,8 @@ def test_closed_loop_tracks_a_circle_on_an_exact_robot(desc, feedback):
     assert tr["tip_rmse_mm"] < 2.0, tr
     est = res.stats.estimation_block()
     assert est["tendon"]["tip_rmse_mm"] < 0.01
-    assert est["paper"]["tip_rmse_mm"] < 2.0 and est["tdcr"]["tip_rmse_mm"] < 2.0
+    for name in ("paper", "tdcr", "fused"):
+        assert est[name]["tip_rmse_mm"] < 2.0, (name, est[name])
     assert res.tick_s.size == res.ticks and res.trace.t
 
 
@@ -103,6 +104,6 @@ def test_replay_reproduces_estimation_metrics_exactly(desc, tmp_path):
     write_report(build_report(exp, "test", tmp_path, res), tmp_path / "report.json")
     out = replay(tmp_path)
     orig = json.loads((tmp_path / "report.json").read_text())["estimation"]
-    for name in ("tendon", "paper", "tdcr"):
+    for name in ("tendon", "paper", "tdcr", "fused"):
         assert out["estimation"][name]["tip_rmse_mm"] == orig[name]["tip_rmse_mm"]
         assert out["estimation"][name]["tip_max_mm"] == orig[name]["tip_max_mm"]
