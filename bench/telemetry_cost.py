@@ -12,6 +12,8 @@ timed. Reported per tick, averaged over ``--ticks`` ticks:
   with telemetry replaced by no-ops;
 - process CPU: the same difference over all threads (includes rerun's sink
   threads, which run beside the control loop);
+- p99 and max: the 99th percentile and the largest telemetry time of one tick
+  (a batch is sent within one tick);
 - close(): the time to flush and finish the file.
 
 Usage: ``python bench/telemetry_cost.py [--ticks 30000] [--repeat 3]``.
@@ -80,24 +82,32 @@ class _Null:
         return None
 
 
-def drive(tel: Telemetry | _Null, data: dict) -> tuple[float, float]:
-    """Run the synthetic loop; return (thread CPU [s], process CPU [s])."""
+def drive(tel: Telemetry | _Null, data: dict,
+          per_tick: np.ndarray | None = None) -> tuple[float, float]:
+    """Run the synthetic loop; return (thread CPU [s], process CPU [s]).
+
+    With ``per_tick``, also store the wall time of each tick's telemetry calls [s].
+    """
     pool = data["pool"]
     q, qc, alpha, imu, truth = data["q"], data["q_cmd"], data["alpha"], data["imu"], data["truth"]
     tip_ref = np.array([0.05, 0.0, 0.42])
     rp_ref = np.array([0.1, -0.1])  # both references: the costlier case
     names = ESTIMATORS
     qk = {e: q[e][0] for e in names}
+    clock = time.perf_counter
     c0, p0 = time.thread_time(), time.process_time()
     for k, tk in enumerate(data["t"]):
         j = k % pool
         for e in names:
             qk[e] = q[e][j]
+        w0 = clock()
         tel.tick(float(tk), qk, qc[j], tip_ref, rp_ref, imu[j], alpha[j], alpha[j], 1, 2.0e-5,
                  4.0e-5)
         gt = truth[j]
         if gt is not None:
             tel.truth(gt, float(tk))
+        if per_tick is not None:
+            per_tick[k] = clock() - w0
     return time.thread_time() - c0, time.process_time() - p0
 
 
@@ -119,14 +129,15 @@ def main() -> None:
           f"{args.shape_hz:g} Hz, batch {args.batch_ticks} ticks; load average "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     print(f"{'run':>4} {'wall us/tick':>13} {'thread CPU':>11} {'process CPU':>12} "
-          f"{'close ms':>9} {'sends':>6} {'MB':>6}")
+          f"{'p99 us':>7} {'max us':>7} {'close ms':>9} {'sends':>6} {'MB':>6}")
     walls = []
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.repeat):
             base_thread, base_proc = drive(_Null(), data)
             tel = Telemetry(Path(tmp) / f"run{r}", kin, ESTIMATORS, rate_hz=args.rate_hz,
                             shape_hz=args.shape_hz, batch_ticks=args.batch_ticks)
-            th, pr = drive(tel, data)
+            per_tick = np.zeros(args.ticks)
+            th, pr = drive(tel, data, per_tick)
             c0 = time.perf_counter()
             tel.close()
             close_ms = 1e3 * (time.perf_counter() - c0)
@@ -134,7 +145,8 @@ def main() -> None:
             walls.append(wall)
             n = args.ticks
             print(f"{r:>4} {wall:>13.1f} {1e6 * (th - base_thread) / n:>11.1f} "
-                  f"{1e6 * (pr - base_proc) / n:>12.1f} {close_ms:>9.1f} {tel.sends:>6} "
+                  f"{1e6 * (pr - base_proc) / n:>12.1f} {1e6 * np.percentile(per_tick, 99):>7.0f} "
+                  f"{1e6 * per_tick.max():>7.0f} {close_ms:>9.1f} {tel.sends:>6} "
                   f"{tel.path.stat().st_size / 1e6:>6.1f}")
     print(f"median wall: {float(np.median(walls)):.1f} us per tick (budget 20); "
           f"load average now {os.getloadavg()[0]:.2f}")

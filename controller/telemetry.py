@@ -62,7 +62,7 @@ BACKBONE_POINTS_PER_SECTION = 10
 TRAIL_S = 2.0  # trail length behind each tip [s]
 TRAIL_HZ = 15.0  # largest rate of trail points [Hz]
 _EPS_T = 1e-9  # slack on the shape period against float rounding [s]
-SLOW_BATCHES = 2  # slow entities are sent every SLOW_BATCHES batches [-]
+SLOW_BATCHES = 3  # slow entities are sent every SLOW_BATCHES batches [-]
 _RAD2DEG = 180.0 / math.pi
 
 #: The entity tree: (path, what is logged there, unit, rate). ``<est>`` is an
@@ -566,8 +566,9 @@ class Telemetry:
     Two cadences keep the number of rerun chunks (each costs tens of
     microseconds whatever its size) low: the motors and the timing are sent
     every ``batch_ticks`` ticks; everything else (raw IMU, errors, attitude,
-    shapes and tips, the command) every ``SLOW_BATCHES * batch_ticks`` ticks.
-    :meth:`close` and :meth:`flush` send everything.
+    shapes and tips, the command) every ``SLOW_BATCHES * batch_ticks`` ticks,
+    an even share of it with each batch. :meth:`close` and :meth:`flush` send
+    everything.
 
     Args:
         run_dir: The run directory (created if missing).
@@ -633,7 +634,6 @@ class Telemetry:
         self._shape_dt = 1.0 / self.shape_hz
         self._last_shape_t = -math.inf
         self._last_truth_shape_t = -math.inf
-        self._batches = 0
 
         url = None
         if spawn:
@@ -719,10 +719,14 @@ class Telemetry:
         self._g_truth_shape = _ShapeGroup("truth", cap, 1 + self.n_disks, self.n_disks, trail)
         self._g_ref_shape = _ShapeGroup("reference", cap, 0, 0, trail)
         self._fast_groups: list[_ScalarGroup | _ShapeGroup] = [self._g_tick]
-        self._slow_groups: list[_ScalarGroup | _ShapeGroup] = [*self._g_imu,
-            self._g_status, self._g_truth, self._g_track, self._g_frame, self._g_err,
-            self._g_rp_ref,
-            *self._g_shape.values(), self._g_truth_shape, self._g_ref_shape]
+        self._slow_groups: list[_ScalarGroup | _ShapeGroup] = [
+            *self._g_imu, self._g_status, self._g_truth, self._g_track, self._g_frame,
+            self._g_err, self._g_rp_ref, *self._g_shape.values(), self._g_truth_shape,
+            self._g_ref_shape]
+        # Slow group j is sent with batch b when b = j (mod SLOW_BATCHES): each batch carries
+        # an even share of them, and sends made back to back are cheaper than spread ones.
+        self._shares = [self._slow_groups[j::SLOW_BATCHES] for j in range(SLOW_BATCHES)]
+        self._batches = 0
 
     def _log_static(self) -> None:
         s = self.stream
@@ -1007,13 +1011,11 @@ class Telemetry:
 
     # batches and the end ----------------------------------------------------------------
     def _batch(self) -> None:
-        """Send the tick-rate groups; every SLOW_BATCHES batches the slow ones too."""
-        for g in self._fast_groups:
-            g.flush(self)
+        """Send the motors and timing, and this batch's share of the slow groups."""
+        self._g_tick.flush(self)
+        for group in self._shares[self._batches % SLOW_BATCHES]:
+            group.flush(self)
         self._batches += 1
-        if self._batches % SLOW_BATCHES == 0:
-            for g in self._slow_groups:
-                g.flush(self)
 
     def _flush_all(self) -> None:
         for g in (*self._fast_groups, *self._slow_groups):

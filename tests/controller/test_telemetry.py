@@ -146,13 +146,16 @@ def test_entities_are_batched_one_chunk_per_batch(recorded):
     # Motors and timing: one chunk of batch_ticks rows per batch, nothing per tick.
     assert chunk_rows(recorded.path, "/motors") == [100] * 30
     assert chunk_rows(recorded.path, "/health/time_s") == [100] * 30
-    # Everything else: one chunk every SLOW_BATCHES batches.
+    # Everything else: one chunk every SLOW_BATCHES batches (the first one may be shorter:
+    # the slow groups take turns, a share per batch).
     slow = 100 * T.SLOW_BATCHES
-    assert chunk_rows(recorded.path, "/imu/2/gyro") == [slow] * (3000 // slow)
-    assert chunk_rows(recorded.path, "/attitude/roll_deg/truth") == [slow // MOCAP_EVERY] * (
-        3000 // slow)
-    assert chunk_rows(recorded.path, "/world/robot/paper") == [slow // 20] * (3000 // slow)
-    assert recorded.sends <= 30 * 2 + 3000 // slow * 25
+    for entity, per_tick in (("/imu/2/gyro", 1.0), ("/attitude/roll_deg/truth", 1 / MOCAP_EVERY),
+                             ("/world/robot/paper", 1 / 20), ("/errors/tip_mm/fused", 1 / 20)):
+        rows = chunk_rows(recorded.path, entity)
+        assert all(r == round(slow * per_tick) for r in rows[1:-1]), (entity, rows)
+        assert len(rows) <= 3000 // slow + 1
+    assert sum(chunk_rows(recorded.path, "/imu/2/gyro")) == 3000
+    assert recorded.sends <= 30 * 2 + (3000 // slow + 1) * 25
 
 
 def test_qp_status_is_recorded_as_steps(recorded):
@@ -171,17 +174,21 @@ def test_no_rr_log_per_tick(kin, tmp_path, monkeypatch):
     monkeypatch.setattr(tel.stream, "send_columns",
                         lambda *a, **k: (sends.append(a[0]), orig(*a, **k)))
     qs = {e: np.zeros(6) for e in ESTS}
-    for k in range(250):
+    n_batches = 2 * T.SLOW_BATCHES
+    for k in range(100 * n_batches):
         tel.tick(k / RATE, qs, qs["paper"], None, None, (), np.zeros(6), np.zeros(6), 0, 0.0,
                  0.0)
     assert calls == []
-    assert sends.count("motors") == 2 and sends.count("health/time_s") == 2  # 2 batches
-    assert sends.count("world/robot/paper") == 1 and sends.count("control/q_cmd") == 1
-    tel.close()  # sends the partial batches
-    assert sends.count("motors") == 3 and sends.count("world/robot/paper") == 2
+    assert sends.count("motors") == n_batches and sends.count("health/time_s") == n_batches
     slow = set(sends) - {"motors", "health/time_s", "health/qp_status"}
-    assert len(slow) == 6 and all(sends.count(e) == 2 for e in slow)
+    assert slow == {"control/q_cmd", "attitude/roll_deg/estimates",
+                    "attitude/pitch_deg/estimates", *(f"world/robot/{e}" for e in ESTS)}
+    assert all(sends.count(e) == 2 for e in slow)  # every SLOW_BATCHES batches
     assert sends.count("health/qp_status") == 1  # one row (the first status), sent once
+    tel.close()  # sends what is pending
+    assert sends.count("motors") == n_batches  # nothing was pending there
+    assert all(2 <= sends.count(e) <= 3 for e in slow)
+    assert rows_by_entity(tel.path)["/control/q_cmd"] == 100 * n_batches // 20
 
 
 def test_shapes_are_at_most_shape_hz(recorded):
