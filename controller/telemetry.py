@@ -672,9 +672,6 @@ class Telemetry:
         self._gt_prev: tuple[float, float, float, float] | None = None
         self._tip_ref = np.zeros(3)
         self._have_tip_ref = False
-        self._rp_ref = np.zeros(2)
-        self._have_rp_ref = False
-        self._q_cmd = np.zeros(self.n_q)
         self._qp_status: float | None = None
         self._last_t = -math.inf
 
