@@ -134,8 +134,28 @@ def test_every_recorded_entity_is_documented_and_every_documented_one_recorded(r
 
 
 def test_blueprint_is_in_the_recording(recorded):
-    kinds = [s.kind for s in RrdReader(recorded.path).blueprints()]
-    assert kinds == ["blueprint"]
+    reader = RrdReader(recorded.path)
+    entries = reader.blueprints()
+    assert [s.kind for s in entries] == ["blueprint"]
+    fields: dict[str, dict[str, list]] = {}
+    for c in reader.store(store=entries[0]).stream().to_chunks():
+        rb = c.to_record_batch()
+        for name in rb.schema.names:
+            if ":" in name:
+                fields.setdefault(c.entity_path.lstrip("/"), {})[name.split(":")[1]] = (
+                    rb.column(name).to_pylist()[-1])
+    views = {v["space_origin"][0]: v["class_identifier"][0]
+             for v in fields.values() if "class_identifier" in v}
+    assert views["world"] == "3D"
+    for origin in ("errors/tip_mm", "attitude/roll_deg", "attitude/pitch_deg", "motors"):
+        assert views[origin] == "TimeSeries"
+    # The root is horizontal: the 3-D view first, then a column of plots starting with errors.
+    roots = [v for v in fields.values() if v.get("container_kind") == [2]]
+    assert len(roots) == 1
+    first, column = roots[0]["contents"]
+    assert fields[first]["space_origin"] == ["world"]
+    assert fields[column]["container_kind"] == [3]
+    assert fields[fields[column]["contents"][0]]["space_origin"] == ["errors/tip_mm"]
 
 
 def chunk_rows(path: Path, entity: str) -> list[int]:
