@@ -47,6 +47,7 @@ import rerun.blueprint as rrb
 from numpy.typing import NDArray
 
 from estimation.compiled import FastFunction
+from estimation.imu_ekf import native
 from estimation.kinematics import Kinematics, section_transform
 from hardware.errors import ConfigError, DataError, LinkError
 from hardware.messages import GroundTruth, ImuSample
@@ -593,6 +594,7 @@ class Telemetry:
         imu_rejected: IMU samples with an index outside the robot's IMUs [-].
         url: Where it streams live, or None.
         link_error: Why the live stream could not be drained at close ("" if it was).
+        shape_native: Whether the shape function runs as compiled C.
     """
 
     def __init__(self, run_dir: Path, kin: Kinematics, estimators: Sequence[str],
@@ -662,7 +664,9 @@ class Telemetry:
 
         self._build_buffers()
         self._log_static()
-        self._shape = FastFunction(shape_function(kin))
+        # Compiled C when a compiler is there (about 3x faster), else CasADi's VM.
+        shape_fn, self.shape_native = native(shape_function(kin))
+        self._shape = FastFunction(shape_fn)
         k = 1 + BACKBONE_POINTS_PER_SECTION * desc.n_sections
         self._shape_views = (
             self._shape.out(0, (3, k)).T, self._shape.out(1, (3, self.n_disks)).T,

@@ -292,6 +292,8 @@ def test_recorded_values(recorded, kin):
 
 
 def test_estimated_shape_is_the_kinematics(recorded, kin):
+    if shutil.which("cc") or shutil.which("gcc"):
+        assert recorded.shape_native  # the values below then come from the compiled C
     t, strips = column(recorded.path, "/world/robot/fused", "LineStrips3D:strips")
     _, centers = column(recorded.path, "/world/robot/fused", "Boxes3D:centers")
     i = 20
