@@ -308,9 +308,12 @@ def run_checks(args: argparse.Namespace) -> dict[str, Any]:
             "tendon_axial_stiffness": cfg.tendons.axial_stiffness,
             "tendon_pretension": cfg.tendons.pretension,
             "tendon_frictionloss": cfg.tendons.frictionloss,
+            "tendon_friction_model": cfg.tendons.friction_model,
             "timestep": cfg.integration.timestep,
             "substeps": cfg.integration.substeps,
             "armature": cfg.backbone.armature,
+            "imu_rate_hz": cfg.imu.rate_hz,
+            "mocap_rate_hz": cfg.mocap.rate_hz,
         },
     }
     res["pcc_agreement"] = pcc_agreement(desc, cfg, args.pcc_configs, args.seed, args.settle)

@@ -9,7 +9,9 @@ Both are built by one chain generator, :func:`chain_bodies`:
   gap) and damping. So node orientations are exact for a uniformly bent rod
   (each joint carries the bend of one gap), and node positions lie on chords
   shorter than the arc's by the factor ``cos(d/2) / sinc(d/2) ~ 1 - d^2/12``
-  (d the bend per gap: 0.8 % at 18 deg per gap, the robot's largest).
+  (d the bend per gap: 0.8 % at 18 deg per gap, the robot's largest). Over
+  random configurations of the reference robot this alone puts the tip a
+  median 1.5 mm from the PCC arc.
 - Each node body carries the rod from the joint below it to the joint above
   it (a capsule with the rod's mass) and, for disks, a box of the disk's size
   and mass.
@@ -35,10 +37,10 @@ The robot adds:
   ``rest_ctrl + W @ spool_angle`` (a push-pull motor at alpha > 0 shortens
   tendon k by rho alpha and releases tendon k + n/2 by as much) and the
   friction anchor.
-- Friction: either MuJoCo's tendon ``frictionloss`` (exact Coulomb stick,
-  solved as constraints, slow) or, by default, an elasto-plastic friction
-  element per tendon that the plant adds to the cable force (see
-  :mod:`hardware.sim.plant`).
+- Friction: by default an elasto-plastic (stick-slip) element per tendon,
+  whose stick spring is part of the actuator gain and whose anchor the drive
+  moves (see :mod:`hardware.sim.motors`); or MuJoCo's tendon ``frictionloss``
+  (a soft constraint: it creeps back at rest, and is slow).
 - IMU sites (gyro and accelerometer sensors) on each end disk, rotated by the
   configured misalignment; a payload body at the tip; gravity along the
   mounting's direction. The world frame *is* the robot base frame, so every

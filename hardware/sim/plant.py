@@ -332,9 +332,10 @@ class SimRobot(Robot):
     def _poses(self) -> tuple[Pose, tuple[Pose, ...]]:
         d = self.data
         rows = self._disk_rows
-        make = Pose._make
-        disks = tuple(map(make, zip(map(tuple, d.xpos[rows].tolist()),
-                                    map(tuple, d.xquat[rows].tolist()), strict=True)))
+        new = tuple.__new__  # Pose is a NamedTuple: build it without its __new__ wrapper
+        disks = tuple([new(Pose, (tuple(p), tuple(q)))
+                       for p, q in zip(d.xpos[rows].tolist(), d.xquat[rows].tolist(),
+                                       strict=True)])
         off = self.plant.tool_offset
         if off == 0.0:
             return disks[-1], disks

@@ -95,6 +95,9 @@ def test_bend_sign_seen_by_the_imu_under_gravity(desc, kin):
     acc0 = np.mean([f.imu[0].acc for f in frames[-100:]], axis=0)
     assert acc0[0] < -9.81 * math.sin(0.3)
     assert acc0[2] > 0.0
+    # and its gyro saw a rotation about +y of about the bend angle
+    rate_y = np.array([f.imu[0].gyro[1] for f in frames])
+    assert float(np.sum(rate_y) * 1e-3) == pytest.approx(0.4, abs=0.04)
 
 
 def test_stroke_is_clamped_and_reported(desc):
