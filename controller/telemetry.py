@@ -8,7 +8,7 @@ Cost model (rerun-sdk 0.41, measured in ``bench/telemetry_cost.py``): one
 its size, so nothing is logged per tick and chunks are few. Every value goes
 into a preallocated numpy buffer. Every ``batch_ticks`` ticks the motors and
 the timing are sent once each with ``send_columns``; everything else (raw IMU,
-errors, attitude, shapes and tips, the command) every ``SLOW_BATCHES`` batches.
+errors, attitude, shapes and tips, the command) about every ``SLOW_S`` seconds.
 Shapes are computed at no more than ``shape_hz`` by one compiled CasADi
 function per estimator. Arrow arrays are built directly from copies of the
 buffers, so the buffers are reused at once.
@@ -63,7 +63,7 @@ BACKBONE_POINTS_PER_SECTION = 10
 TRAIL_S = 2.0  # trail length behind each tip [s]
 TRAIL_HZ = 15.0  # largest rate of trail points [Hz]
 _EPS_T = 1e-9  # slack on the shape period against float rounding [s]
-SLOW_BATCHES = 3  # slow entities are sent every SLOW_BATCHES batches [-]
+SLOW_S = 0.4  # the slow entities are sent about this often (a whole number of batches) [s]
 _RAD2DEG = 180.0 / math.pi
 
 #: The entity tree: (path, what is logged there, unit, rate). ``<est>`` is an
@@ -567,8 +567,8 @@ class Telemetry:
     Two cadences keep the number of rerun chunks (each costs tens of
     microseconds whatever its size) low: the motors and the timing are sent
     every ``batch_ticks`` ticks; everything else (raw IMU, errors, attitude,
-    shapes and tips, the command) every ``SLOW_BATCHES * batch_ticks`` ticks,
-    an even share of it with each batch. :meth:`close` and :meth:`flush` send
+    shapes and tips, the command) every ``slow_batches`` batches (about
+    ``SLOW_S``), an even share of it with each batch. :meth:`close` and :meth:`flush` send
     everything.
 
     Args:
@@ -595,6 +595,7 @@ class Telemetry:
         url: Where it streams live, or None.
         link_error: Why the live stream could not be drained at close ("" if it was).
         shape_native: Whether the shape function runs as compiled C.
+        slow_batches: Batches between two sends of a slow entity [-].
     """
 
     def __init__(self, run_dir: Path, kin: Kinematics, estimators: Sequence[str],
@@ -620,6 +621,7 @@ class Telemetry:
         self.rate_hz = float(rate_hz)
         self.shape_hz = float(shape_hz)
         self.batch_ticks = batch_ticks
+        self.slow_batches = max(1, round(SLOW_S * self.rate_hz / batch_ticks))
         self.n_q = kin.n_q
         self.n_motors = desc.n_motors
         self.n_imus = desc.n_imus
@@ -682,7 +684,8 @@ class Telemetry:
     # set-up -------------------------------------------------------------------------
     def _build_buffers(self) -> None:
         b = self.batch_ticks
-        slow = SLOW_BATCHES * b
+        sb = self.slow_batches
+        slow = sb * b
         n_q, m, ne = self.n_q, self.n_motors, len(self.estimators)
         ar = np.arange
         # Tick rate, sent every batch: motor_cmd | motor_meas | qp_solve_s, tick_s.
@@ -690,7 +693,7 @@ class Telemetry:
         self._g_tick = _ScalarGroup(b, 2 * m + 2, [
             _ScalarEntity("motors", interleaved, 1.0),
             _ScalarEntity("health/time_s", ar(2 * m, 2 * m + 2), 1.0)])
-        # Slow groups, sent every SLOW_BATCHES batches. Raw IMU samples may come several per
+        # Slow groups, sent every slow_batches batches. Raw IMU samples may come several per
         # tick: room for 2 per tick, sent early if full.
         self._g_imu = [
             _ScalarGroup(2 * slow, 6, [_ScalarEntity(f"imu/{i}/gyro", ar(3), 1.0),
@@ -724,9 +727,9 @@ class Telemetry:
             *self._g_imu, self._g_status, self._g_truth, self._g_track, self._g_frame,
             self._g_err, self._g_rp_ref, *self._g_shape.values(), self._g_truth_shape,
             self._g_ref_shape]
-        # Slow group j is sent with batch b when b = j (mod SLOW_BATCHES): each batch carries
+        # Slow group j is sent with batch b when b = j (mod slow_batches): each batch carries
         # an even share of them, and sends made back to back are cheaper than spread ones.
-        self._shares = [self._slow_groups[j::SLOW_BATCHES] for j in range(SLOW_BATCHES)]
+        self._shares = [self._slow_groups[j::sb] for j in range(sb)]
         self._batches = 0
 
     def _log_static(self) -> None:
@@ -1014,7 +1017,7 @@ class Telemetry:
     def _batch(self) -> None:
         """Send the motors and timing, and this batch's share of the slow groups."""
         self._g_tick.flush(self)
-        for group in self._shares[self._batches % SLOW_BATCHES]:
+        for group in self._shares[self._batches % self.slow_batches]:
             group.flush(self)
         self._batches += 1
 

@@ -166,14 +166,15 @@ def test_entities_are_batched_one_chunk_per_batch(recorded):
     # Motors and timing: one chunk of batch_ticks rows per batch, nothing per tick.
     assert chunk_rows(recorded.path, "/motors") == [100] * 30
     assert chunk_rows(recorded.path, "/health/time_s") == [100] * 30
-    # Everything else: one chunk every SLOW_BATCHES batches (the first one may be shorter:
+    # Everything else: one chunk every slow_batches batches (the first one may be shorter:
     # the slow groups take turns, a share per batch).
-    slow = 100 * T.SLOW_BATCHES
+    assert recorded.slow_batches == round(T.SLOW_S * RATE / 100)
+    slow = 100 * recorded.slow_batches
     for entity, per_tick in (("/imu/2/gyro", 1.0), ("/attitude/roll_deg/truth", 1 / MOCAP_EVERY),
                              ("/world/robot/paper", 1 / 20), ("/errors/tip_mm/fused", 1 / 20)):
         rows = chunk_rows(recorded.path, entity)
         assert all(r == round(slow * per_tick) for r in rows[1:-1]), (entity, rows)
-        assert len(rows) <= 3000 // slow + 1
+        assert len(rows) <= 3000 // slow + 2  # first share early, remainder at close
     assert sum(chunk_rows(recorded.path, "/imu/2/gyro")) == 3000
     assert recorded.sends <= 30 * 2 + (3000 // slow + 1) * 25
 
@@ -194,7 +195,7 @@ def test_no_rr_log_per_tick(kin, tmp_path, monkeypatch):
     monkeypatch.setattr(tel.stream, "send_columns",
                         lambda *a, **k: (sends.append(a[0]), orig(*a, **k)))
     qs = {e: np.zeros(6) for e in ESTS}
-    n_batches = 2 * T.SLOW_BATCHES
+    n_batches = 2 * tel.slow_batches
     for k in range(100 * n_batches):
         tel.tick(k / RATE, qs, qs["paper"], None, None, (), np.zeros(6), np.zeros(6), 0, 0.0,
                  0.0)
@@ -203,7 +204,7 @@ def test_no_rr_log_per_tick(kin, tmp_path, monkeypatch):
     slow = set(sends) - {"motors", "health/time_s", "health/qp_status"}
     assert slow == {"control/q_cmd", "attitude/roll_deg/estimates",
                     "attitude/pitch_deg/estimates", *(f"world/robot/{e}" for e in ESTS)}
-    assert all(sends.count(e) == 2 for e in slow)  # every SLOW_BATCHES batches
+    assert all(sends.count(e) == 2 for e in slow)  # every slow_batches batches
     assert sends.count("health/qp_status") == 1  # one row (the first status), sent once
     tel.close()  # sends what is pending
     assert sends.count("motors") == n_batches  # nothing was pending there
