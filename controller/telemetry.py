@@ -716,7 +716,7 @@ class Telemetry:
         self._g_rp_ref = _ScalarGroup(cap, 2, [
             _ScalarEntity("attitude/roll_deg/reference", np.array([0]), _RAD2DEG),
             _ScalarEntity("attitude/pitch_deg/reference", np.array([1]), _RAD2DEG)])
-        every = max(1, int(round(self.shape_hz / TRAIL_HZ)))
+        every = max(1, math.ceil(self.shape_hz / TRAIL_HZ - 1e-9))
         trail = (max(2, int(round(TRAIL_S * self.shape_hz / every))), every)
         k = 1 + BACKBONE_POINTS_PER_SECTION * self.kin.desc.n_sections
         self._g_shape = {e: _ShapeGroup(e, cap, k, self.n_disks, trail) for e in self.estimators}
