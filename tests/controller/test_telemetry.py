@@ -304,6 +304,14 @@ def test_estimated_shape_is_the_kinematics(recorded, kin):
     assert np.allclose(np.asarray(centers[i]), kin.disk_frames(q)[0], atol=1e-6)
     trail = np.asarray(strips[i][1])
     assert np.allclose(trail[-1], kin.tip(q)[0], atol=1e-6)  # the trail ends at the tip
+    # Trail points: one frame in `every` (at most TRAIL_HZ), over the last TRAIL_S.
+    every = math.ceil(50.0 / T.TRAIL_HZ)
+    _, tips = column(recorded.path, "/world/robot/fused", "Points3D:positions")
+    j = len(t) - 3
+    trail = np.asarray(strips[j][1])
+    assert len(trail) == round(T.TRAIL_S * 50.0 / every) + 1
+    kept = [r for r in range(j + 1) if r % every == 0][-(len(trail) - 1):]
+    assert np.allclose(trail[:-1], np.asarray([tips[r][0] for r in kept]), atol=1e-6)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
