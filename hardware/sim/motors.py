@@ -53,9 +53,9 @@ Array = NDArray[np.float64]
 
 
 def _drive_function(n_m: int, n_t: int, limits: Motors, bandwidth: float, dt: float,
-                    half_play: float, winding: Array, rest: Array, stiffness: Array,
-                    stick: Array, friction: float) -> ca.Function:
-    """The one-step map (target, state, L) -> (new state, ctrl)."""
+                    half_play: float, lsb: float, winding: Array, rest: Array,
+                    stiffness: Array, stick: Array, friction: float) -> ca.Function:
+    """The one-step map (target, state, L) -> (new state, ctrl, encoder)."""
     tgt = ca.SX.sym("target", n_m)
     s = ca.SX.sym("state", 3 * n_m + n_t)
     length = ca.SX.sym("length", n_t)
@@ -74,7 +74,9 @@ def _drive_function(n_m: int, n_t: int, limits: Motors, bandwidth: float, dt: fl
     a1 = ca.fmin(ca.fmax(anchor, length - slip), length + slip)
     cable = ca.DM(rest) + ca.DM(winding) @ sp1
     ctrl = (k * cable + sig * a1) / (k + sig)
-    return ca.Function("tendon_drive", [tgt, s, length], [ca.vertcat(x1, v1, sp1, a1), ctrl])
+    enc = ca.floor(x1 / lsb + 0.5) * lsb if lsb > 0.0 else x1
+    return ca.Function("tendon_drive", [tgt, s, length],
+                       [ca.vertcat(x1, v1, sp1, a1), ctrl, enc])
 
 
 class TendonDrive:
@@ -111,13 +113,14 @@ class TendonDrive:
                 raise ValueError(f"{name} must be a contiguous float64 array of shape ({n_t},)")
         self._k = np.asarray(stiffness, dtype=float).copy()
         self._sigma = np.asarray(stick, dtype=float).copy()
-        self._fun = _drive_function(n_m, n_t, limits, bandwidth, dt, self.half_play,
+        self._fun = _drive_function(n_m, n_t, limits, bandwidth, dt, self.half_play, self.lsb,
                                     np.asarray(winding, float), np.asarray(rest, float),
                                     self._k, self._sigma, friction)
         self._rest = np.asarray(rest, dtype=float).copy()
         self.target = np.zeros(n_m)
         self._state = np.zeros(3 * n_m + n_t)
         self._new = np.zeros_like(self._state)
+        self._enc = np.zeros(n_m)
         self._length = length
         self._ctrl = ctrl
         self._buf, self._eval = self._fun.buffer()
@@ -126,6 +129,7 @@ class TendonDrive:
             self._buf.set_arg(i, memoryview(a))  # type: ignore[call-arg,arg-type]
         self._buf.set_res(0, memoryview(self._new))  # type: ignore[call-arg,arg-type]
         self._buf.set_res(1, memoryview(ctrl))  # type: ignore[call-arg,arg-type]
+        self._buf.set_res(2, memoryview(self._enc))  # type: ignore[call-arg,arg-type]
 
     # state views
     @property
@@ -152,6 +156,7 @@ class TendonDrive:
         """Motors at rest at zero, spools centred, friction relaxed; writes ctrl."""
         self.target[:] = 0.0
         self._state[:] = 0.0
+        self._enc[:] = 0.0
         self._state[3 * self.n :] = self._length
         self._ctrl[:] = (self._k * self._rest + self._sigma * self._length) / (
             self._k + self._sigma)
@@ -171,11 +176,5 @@ class TendonDrive:
         return e < tol and float(np.max(np.abs(self.velocity))) < tol
 
     def encoder(self) -> Array:
-        """Encoder angle of every shaft [rad] (a new array)."""
-        x = self._state[: self.n]
-        if self.lsb > 0.0:
-            out = x / self.lsb
-            np.rint(out, out=out)
-            out *= self.lsb
-            return out
-        return x.copy()
+        """Encoder angle of every shaft after the last step [rad] (a new array)."""
+        return self._enc.copy()
