@@ -1,20 +1,27 @@
 """The simulated robot: the MuJoCo plant behind :class:`hardware.interface.Robot`.
 
-Lockstep: each :meth:`SimRobot.write` applies the motor setpoints and
-advances the plant by one control period (``substeps`` MuJoCo steps). The
-samples of that period are returned by the next :meth:`SimRobot.read`:
+Lockstep: each :meth:`SimRobot.write` clamps the setpoints to the stroke,
+hands them to the tendon drive (motor servos, backlash, tendon friction:
+:mod:`hardware.sim.motors`) and advances the plant by one control period
+(``substeps`` MuJoCo steps, the drive stepped before each). The samples of
+that period are returned by the next :meth:`SimRobot.read`:
 
 - IMU samples at the IMU rate: the MuJoCo gyro and accelerometer of each IMU
   site (true values, in the IMU frame), through the IMU error model. A sample
   is stamped with the time at which MuJoCo evaluated the sensors, the start of
   the step that computed it.
-- The motor encoder angles at the time of the read (quantized shaft angles).
+- The motor encoder angles after the last step (quantized shaft angles).
 - Motion-capture captures (noisy tip and disk poses) due in the period.
 
 :meth:`SimRobot.truth` gives the exact current poses for metrics. A diverging
 plant (NaN or huge state) raises :class:`~hardware.errors.SimulationError`
 naming the time; every frame returned before it is valid and no NaN is ever
-returned.
+returned. Payloads (:meth:`SimRobot.set_payload`) and pushes
+(:meth:`SimRobot.push`, through ``xfrc_applied``) change the loads at run
+time.
+
+Cost: the write/read hot path allocates only the returned command, the frame
+and its encoder array; MuJoCo's arrays are read through views bound once.
 """
 
 from __future__ import annotations
