@@ -21,13 +21,15 @@ settle_s = 0.0                   # extra hold after calibration [s]
 [ik]                             # see controller.ik
 position_weight = 1000.0         # [1/m]
 attitude_weight = 0.0            # [1/rad]; attitude references use 100 when 0
-position_gain = 20.0             # closed-loop gain K [1/s]
-attitude_gain = 20.0             # [1/s]
+position_gain = 1.0              # closed-loop gain K [1/s]; the paper EKF follows its
+                                 # accelerometers within ~50 ms: a faster loop on it goes unstable
+attitude_gain = 1.0              # [1/s]
 posture_weight = 0.1             # [1/rad] pull toward the straight pose (redundancy)
 posture_gain = 1.0               # [1/s]
 damping = 1e-4                   # lambda on |dq|^2
 cone_facets = 16
 q_rate_max = 2.0                 # [rad/s] per bending-vector entry
+jacobian_at = "command"          # estimate | command: where the task Jacobians are taken
 
 [smoothing]
 enabled = true                   # ruckig on the motor commands (limits from robot.toml)
@@ -97,17 +99,19 @@ class IkConfig:
         damping: Regularisation lambda on |dq|^2 [-].
         cone_facets: Facets of the polygonal bend cone [-].
         q_rate_max: Rate limit of each bending-vector entry [rad/s].
+        jacobian_at: ``estimate`` or ``command`` (see controller.ik).
     """
 
     position_weight: float = 1000.0
     attitude_weight: float = 0.0
-    position_gain: float = 20.0
-    attitude_gain: float = 20.0
+    position_gain: float = 1.0
+    attitude_gain: float = 1.0
     posture_weight: float = 0.1
     posture_gain: float = 1.0
     damping: float = 1e-4
     cone_facets: int = 16
     q_rate_max: float = 2.0
+    jacobian_at: str = "command"
 
 
 @dataclass(frozen=True)
@@ -285,6 +289,7 @@ def experiment_from_dict(raw: dict[str, Any], source: str, default_name: str = "
         damping=k.number("damping", d.damping, lo=0.0, hi=1e3),
         cone_facets=k.integer("cone_facets", d.cone_facets, lo=4, hi=64),
         q_rate_max=k.number("q_rate_max", d.q_rate_max, lo=0.0, hi=100.0, lo_open=True),
+        jacobian_at=k.string("jacobian_at", d.jacobian_at, choices=("estimate", "command")),
     )
     k.finish()
 

@@ -97,6 +97,9 @@ STATUS_NAMES = {
     STATUS_UPDATE_ERROR: "update_error",
     STATUS_SCALED_BACK: "scaled_back",
 }
+#: Where the task Jacobians are evaluated: at the estimate q_hat (DESIGN 4) or at q_cmd.
+JACOBIAN_AT = ("estimate", "command")
+
 _SOLVED = int(osqp.SolverStatus.OSQP_SOLVED.value)
 _SOLVED_INACCURATE = int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE.value)
 
@@ -616,6 +619,8 @@ class IkSolver:
         history: Ticks of per-solve status and timing kept for :meth:`summary` [-].
         codegen: Compile the per-tick function to C (:func:`compile_c`);
             False keeps the CasADi VM (slower, no compiler needed).
+        jacobian_at: ``estimate`` (DESIGN 4: J(q_hat)) or ``command`` (J(q_cmd), with
+            the task error still taken on the estimate).
 
     Attributes:
         backend: ``"c"`` or ``"sx (...)"``: how the per-tick function runs.
@@ -639,7 +644,11 @@ class IkSolver:
         tuning: OsqpTuning | None = None,
         history: int = 1 << 20,
         codegen: bool = True,
+        jacobian_at: str = "estimate",
     ) -> None:
+        if jacobian_at not in JACOBIAN_AT:
+            raise ConfigError("IkSolver", "jacobian_at", jacobian_at, " | ".join(JACOBIAN_AT))
+        self.jacobian_at = jacobian_at
         if not tasks:
             raise ConfigError("IkSolver", "tasks", [], "at least one task")
         if history < 1:
@@ -685,8 +694,13 @@ class IkSolver:
         ref = ca.SX.sym("ref", 10)  # position 3, velocity 3, roll/pitch 2, rate 2
 
         p_fk = kin.f_tip(q_hat)[0]
-        jp = kin.f_jac_tip(q_hat)[0]
-        rp_fk, jrp = kin.f_rp(q_hat)
+        # The task error is always on the estimate; its Jacobian may be taken at
+        # the (noise-free) command instead, so estimator noise near a singular
+        # pose cannot swing the direction of motion.
+        q_j = q_cmd if self.jacobian_at == "command" else q_hat
+        jp = kin.f_jac_tip(q_j)[0]
+        rp_fk = kin.f_rp(q_hat)[0]
+        jrp = kin.f_rp(q_j)[1]
         quat = meas[3:7] / ca.norm_2(meas[3:7])
         w, x, y, z = quat[0], quat[1], quat[2], quat[3]
         # Same convention as f_rp: roll = atan2(R21, R22), pitch = asin(-R20).

@@ -127,7 +127,7 @@ def build_ik(kin: Kinematics, cfg: IkConfig, dt: float, reference_kind: str) -> 
         MotorStrokeLimit(),
         MotorRateLimit(),
     ]
-    return IkSolver(kin, tasks, limits, dt)
+    return IkSolver(kin, tasks, limits, dt, jacobian_at=cfg.jacobian_at)
 
 
 class ControlLoop:

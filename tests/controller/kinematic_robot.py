@@ -29,6 +29,7 @@ class KinematicRobot(Robot):
         self.alpha = np.zeros(desc.n_motors)
         self.q = np.zeros(desc.n_q)
         self.q_prev = np.zeros(desc.n_q)
+        self.p_hist = [self.kin.end_frames(self.q)[0]] * 3
         self.t = 0.0
         self.next_mocap = 0.0
         self.g = np.asarray(desc.gravity_in_base)
@@ -43,10 +44,12 @@ class KinematicRobot(Robot):
         _, rots = self.kin.end_frames(self.q)
         jw = np.asarray(self.kin.f_jac_ends(self.q))
         qdot = (self.q - self.q_prev) / self.dt
+        p0, p1, p2 = self.p_hist
+        lin = (p2 - 2 * p1 + p0) / self.dt**2  # disk accelerations, base frame
         imu = []
         for i, r in enumerate(rots):
             w = r.T @ (jw[3 * i:3 * i + 3] @ qdot)
-            a = r.T @ (-self.g)
+            a = r.T @ (lin[i] - self.g)
             self.samples += 1
             if self.nan_every and self.samples % self.nan_every == 0:
                 a = np.array([np.nan, 0, 0])
@@ -64,6 +67,7 @@ class KinematicRobot(Robot):
         self.alpha = applied.angles.copy()
         self.q_prev = self.q
         self.q = self.pinv @ self.alpha
+        self.p_hist = [self.p_hist[1], self.p_hist[2], self.kin.end_frames(self.q)[0]]
         self.t += self.dt
         return applied
 

@@ -15,7 +15,7 @@ from tests.controller.kinematic_robot import KinematicRobot
 
 CIRCLE = {
     "name": "t",
-    "controller": {"feedback": "paper", "calibration_s": 0.5},
+    "controller": {"feedback": "tdcr", "calibration_s": 0.5},
     "reference": {"type": "circle", "centre": [0.0, 0.0, 0.42], "normal": [0, 0, 1],
                   "size": 0.06, "period": 4.0, "repeats": 1, "approach": 1.0, "stop": 0.2},
     "metrics": {"skip_s": 1.0},
@@ -43,8 +43,11 @@ def test_closed_loop_tracks_a_circle_on_an_exact_robot(desc, feedback):
     assert tr["tip_rmse_mm"] < 2.0, tr
     est = res.stats.estimation_block()
     assert est["tendon"]["tip_rmse_mm"] < 0.01
-    for name in ("paper", "tdcr", "fused"):
+    for name in ("tdcr", "fused"):
         assert est[name]["tip_rmse_mm"] < 2.0, (name, est[name])
+    # The published EKF follows its accelerometers within ~50 ms, so even the
+    # gentle accelerations of this circle show in its estimate.
+    assert est["paper"]["tip_rmse_mm"] < 10.0, est["paper"]
     assert res.tick_s.size == res.ticks and res.trace.t
 
 
