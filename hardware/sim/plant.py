@@ -34,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hardware.description import RobotDescription
-from hardware.errors import SimulationError
+from hardware.errors import ConfigError, SimulationError
 from hardware.interface import Robot
 from hardware.messages import GroundTruth, ImuSample, MotorCommand, Pose, SensorFrame
 from hardware.sim.config import SimConfig, load_sim_config
@@ -94,9 +94,9 @@ class SimRobot(Robot):
         imu_period = 1.0 / self.cfg.imu.rate_hz
         every = imu_period / self._dt
         if abs(every - round(every)) > 1e-6 or round(every) < 1:
-            raise SimulationError(
-                f"{self.cfg.source}: the IMU period {imu_period:g} s (imu.rate_hz) must be a "
-                f"whole number of timesteps ({self._dt:g} s)")
+            raise ConfigError(self.cfg.source, "imu.rate_hz", self.cfg.imu.rate_hz,
+                              f"a rate whose period is a whole number of timesteps "
+                              f"(integration.timestep = {self._dt:g} s)")
         self._imu_every = int(round(every))
         self.data = d = mujoco.MjData(self.model)
         tc, ms = self.cfg.tendons, self.cfg.motors

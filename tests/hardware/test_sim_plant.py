@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from estimation.kinematics import Kinematics
-from hardware.errors import SimulationError, TdcrError
+from hardware.errors import ConfigError, SimulationError, TdcrError
 from hardware.messages import MotorCommand
 from hardware.sim.config import Integration, SimConfig
 from hardware.sim.plant import SimRobot
@@ -296,3 +296,9 @@ def test_drive_respects_motor_limits_backlash_and_encoder_counts(desc):
         lsb = 2 * math.pi / lim.encoder_counts
         enc = r.read().motor_angles
         assert np.allclose(enc / lsb, np.round(enc / lsb)) and np.all(np.abs(enc - cmd) <= lsb)
+
+
+def test_imu_rate_must_fit_the_timestep(desc):
+    cfg = _cfg(imu={"rate_hz": 300.0})
+    with pytest.raises(ConfigError, match="imu.rate_hz"):
+        SimRobot(desc, cfg)
