@@ -31,7 +31,8 @@ def test_short_plant_check_writes_the_json_keys(tmp_path, capsys):
     for k in ("gyro_noise_density_ratio", "accel_noise_density_ratio",
               "gyro_bias_instability_ratio"):
         assert res["imu"][k] > 0.0
-    assert res["real_time_factor"] > 0.0
+    assert res["real_time_factor"] == max(res["real_time"]["runs"]) > 0.0
+    assert len(res["real_time"]["runs_gc_on"]) == 3
     study = res["timestep_study"]
     assert [e["timestep"] for e in study] == [0.00025, 0.0005, 0.001, 0.002]
     assert study[0]["tip_rms_diff_mm"] == 0.0
