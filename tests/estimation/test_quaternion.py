@@ -153,7 +153,7 @@ def test_from_two_vectors_opposite() -> None:
 @given(nonzero_vecs())
 def test_from_gravity_has_no_twist_and_puts_acc_up(acc: np.ndarray) -> None:
     q = quat.from_gravity(acc)
-    assert abs(q[3]) < 1e-12  # no rotation component about world z
+    assert abs(q[3]) < 1e-9  # no rotation component about world z (round-off near upside down)
     np.testing.assert_allclose(quat.rotate(q, acc), [0, 0, np.linalg.norm(acc)], atol=1e-9)
 
 
