@@ -133,6 +133,7 @@ class IkResult(NamedTuple):
         ok: Whether the step was accepted; False means the last command is held.
         iterations: ADMM iterations [-].
         polished: Whether OSQP's polishing succeeded (exact active-set answer).
+        code: Numeric status (OSQP's, or one of the ``STATUS_*`` codes here).
     """
 
     dq: Array
@@ -143,6 +144,7 @@ class IkResult(NamedTuple):
     ok: bool
     iterations: int
     polished: bool
+    code: int = 1
 
 
 @dataclass(frozen=True)
@@ -1034,7 +1036,7 @@ class IkSolver:
         self.solves += 1
         name = STATUS_NAMES.get(code, f"status_{code}")
         self.status_counts[name] = self.status_counts.get(name, 0) + 1
-        return IkResult(dq, q_new, name, solve_time, step_time, ok, iters, polished)
+        return IkResult(dq, q_new, name, solve_time, step_time, ok, iters, polished, code)
 
     def _held(self, q_cmd: Array) -> Array:
         self.failures += 1

@@ -19,6 +19,7 @@ import numpy as np
 import tomli_w
 from tqdm import tqdm
 
+from controller.estimators import ESTIMATORS
 from controller.evaluation import Segment
 from controller.experiments import Experiment
 from controller.loop import ControlLoop, LoopResult
@@ -48,6 +49,9 @@ class RunOptions:
         baud: Baud rate (``serial`` backend).
         progress: Show a progress bar.
         quiet: Print no summary.
+        telemetry: Write the rerun recording (``recording.rrd``).
+        spawn: Also open a rerun viewer (bound to localhost).
+        connect: Also stream to a running viewer at this URL or port.
     """
 
     backend: str = "sim"
@@ -58,6 +62,9 @@ class RunOptions:
     baud: int = 2_000_000
     progress: bool = True
     quiet: bool = False
+    telemetry: bool = True
+    spawn: bool = False
+    connect: str | None = None
 
 
 def make_run_dir(out: Path, name: str) -> Path:
@@ -148,19 +155,37 @@ def run_experiment(exp: Experiment, opts: RunOptions) -> tuple[dict[str, Any], P
     robot = make_robot(exp, desc, opts)
     recorder = SensorRecorder(run_dir, desc.n_imus, desc.n_motors,
                               meta={"rate_hz": exp.controller.rate_hz, "backend": opts.backend})
+    tel: Any = None
     bar: Any = None
+    res: LoopResult | None = None
     try:
+        if opts.telemetry:
+            from controller.telemetry import Telemetry
+
+            tel = Telemetry(run_dir, kin, ESTIMATORS, rate_hz=exp.controller.rate_hz,
+                            spawn=opts.spawn, connect=opts.connect, name=exp.name)
         robot.connect()
-        loop = ControlLoop(exp, robot, kin, reference, build_segments(exp), recorder=recorder)
+        loop = ControlLoop(exp, robot, kin, reference, build_segments(exp), recorder=recorder,
+                           sink=TelemetrySink(tel) if tel is not None else None)
         if opts.progress and sys.stderr.isatty():
             bar = tqdm(total=100, desc=exp.name, unit="%", file=sys.stderr, leave=False)
-        res: LoopResult = loop.run(duration, progress=_progress_cb(bar))
+        res = loop.run(duration, progress=_progress_cb(bar))
     finally:
+        # Whatever happened, keep what was recorded.
         recorder.close()
         robot.close()
+        if tel is not None:
+            tel.close()
         if bar is not None:
             bar.close()
-    report = build_report(exp, opts.backend, run_dir, res)
+    extra: dict[str, Any] = {}
+    if tel is not None and tel.ticks:
+        extra["telemetry"] = {"us_per_tick": round(1e6 * tel.cost_s / tel.ticks, 3),
+                              "recording": str(run_dir / "recording.rrd")}
+    report = build_report(exp, opts.backend, run_dir, res, extra)
+    write_report(report, run_dir / "report.json")
+    save_trace(res, run_dir / "trace.npz")
+    report["plots"] = [p.name for p in render_plots(run_dir)]
     write_report(report, run_dir / "report.json")
     if opts.json_path is not None:
         opts.json_path.parent.mkdir(parents=True, exist_ok=True)
@@ -169,6 +194,55 @@ def run_experiment(exp: Experiment, opts: RunOptions) -> tuple[dict[str, Any], P
         print(summary_table(report))
         print(f"\nrun dir: {run_dir}")
     return report, run_dir
+
+
+class TelemetrySink:
+    """Feeds the rerun telemetry from the loop, after each write (off the timed part).
+
+    Args:
+        tel: The run's :class:`controller.telemetry.Telemetry`.
+    """
+
+    def __init__(self, tel: Any) -> None:
+        self.tel = tel
+
+    def __call__(self, loop: ControlLoop, frame: Any, applied: Any, tick_s: float) -> None:
+        """Send one tick (and its motion-capture samples)."""
+        ref = loop.last_ref
+        ik = loop.last_ik
+        self.tel.tick(
+            loop.t_ref, loop.bank.q, loop.q_cmd,
+            None if ref is None else ref.position,
+            None if ref is None else ref.roll_pitch,
+            frame.imu, applied.angles, frame.motor_angles,
+            0 if ik is None else ik.code, 0.0 if ik is None else ik.solve_time_s, tick_s,
+        )
+        for gt in frame.truth:
+            self.tel.truth(gt, gt.t - loop.t0)
+
+
+def save_trace(res: LoopResult, path: Path) -> None:
+    """Write the decimated plot series of a run (see controller.evaluation.Trace)."""
+    a = res.trace.arrays()
+    flat: dict[str, Any] = {k: v for k, v in a.items() if k not in ("est", "err")}
+    for name, v in a["est"].items():
+        flat[f"est_{name}"] = v
+    for name, v in a["err"].items():
+        flat[f"err_{name}"] = v
+    np.savez_compressed(path, **flat)
+
+
+def render_plots(run_dir: Path) -> list[Path]:
+    """The run's PNG plots (empty if rendering is unavailable or fails)."""
+    try:
+        from controller.render import render_run
+    except ImportError:
+        return []
+    try:
+        return render_run(run_dir)
+    except Exception as exc:  # noqa: BLE001 - a plot must never lose a run's report
+        print(f"warning: plots not rendered: {exc}", file=sys.stderr)
+        return []
 
 
 def _progress_cb(bar: Any) -> Any:

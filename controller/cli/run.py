@@ -28,6 +28,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", default=None, help="serial port (--backend serial)")
     p.add_argument("--baud", type=int, default=2_000_000, help="baud rate (--backend serial)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-telemetry", action="store_true", help="write no rerun recording")
+    p.add_argument("--spawn", action="store_true",
+                   help="open a rerun viewer on the live run (bound to 127.0.0.1)")
+    p.add_argument("--connect", default=None, metavar="URL|PORT",
+                   help="stream to a running rerun viewer on this machine")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -38,6 +43,7 @@ def run(args: argparse.Namespace) -> int:
     exp = load_experiment(args.experiment, sets)
     opts = RunOptions(backend=args.backend, duration=args.duration, out=args.out,
                       json_path=args.json, port=args.port, baud=args.baud,
-                      progress=not args.no_progress)
+                      progress=not args.no_progress, telemetry=not args.no_telemetry,
+                      spawn=args.spawn, connect=args.connect)
     report, _ = run_experiment(exp, opts)
     return 0 if report["complete"] else 1
