@@ -158,6 +158,10 @@ class Evaluator:
         truth_z = z_axis_of_quat(gt.tip.quat)
         truth_rp = roll_pitch_of_quat(gt.tip.quat)
         ref = self.reference.sample(tr)
+        if ref.position is None and ref.q is not None:
+            # A configuration reference is scored by the tip it implies.
+            self.kin.fast_tip(ref.q)
+            ref = ref._replace(position=self.kin.fast_tip.res[0].copy())
         seg = self._segment(tr)
         targets = (self.stats,) if seg is None else (self.stats, seg.stats)
         fast_tip = self.kin.fast_tip

@@ -147,9 +147,9 @@ class ControlLoop:
     def __init__(self, exp: Experiment, robot: Robot, kin: Kinematics, reference: Reference,
                  segments: Sequence[Segment] = (), recorder: SensorRecorder | None = None,
                  sink: TickSink | None = None) -> None:
-        if reference.kind not in ("position", "attitude"):
-            raise TdcrError(f"the control loop tracks position or attitude references, not "
-                            f"'{reference.kind}'")
+        if reference.kind not in ("position", "attitude", "configuration"):
+            raise TdcrError(f"the control loop tracks position, attitude or configuration "
+                            f"references, not '{reference.kind}'")
         self.exp = exp
         self.robot = robot
         self.kin = kin
@@ -160,7 +160,10 @@ class ControlLoop:
         self.dt = 1.0 / exp.controller.rate_hz
         self.m = kin.motor_matrix
         self.bank = EstimatorBank(self.desc, kin, exp.controller.rate_hz)
-        self.ik = build_ik(kin, exp.ik, self.dt, reference.kind)
+        self.ik = build_ik(kin, exp.ik, self.dt,
+                           "position" if reference.kind == "configuration" else reference.kind)
+        self._cone = np.array([s.max_bend * math.cos(math.pi / exp.ik.cone_facets)
+                               for s in self.desc.sections])
         mot = self.desc.motors
         n_m = self.desc.n_motors
         self.smoother = (
@@ -227,7 +230,13 @@ class ControlLoop:
                 if not bank.calibrated and t >= calib_t:
                     bank.calibrate()
                 self.t_ref = t_ref = t - self.t0
-                if t_ref >= 0.0:
+                if t_ref >= 0.0 and ref_kind == "configuration":
+                    ref = self.reference.sample(t_ref)
+                    self.last_ref = ref
+                    self._configuration_step(ref)
+                    np.dot(self.m, self.q_cmd, out=self.alpha_target)
+                    np.dot(self.m, self.q_rate, out=self.alpha_rate)
+                elif t_ref >= 0.0:
                     ref = self.reference.sample(t_ref)
                     self.last_ref = ref
                     ikr = (IkReference(position=ref.position, velocity=ref.velocity) if ikref_pos
@@ -307,6 +316,26 @@ class ControlLoop:
             peak_tip_speed=ev.peak_tip_speed,
             max_bend_rad=ev.max_bend,
         )
+
+    def _configuration_step(self, ref: Any) -> None:
+        """Track a configuration reference in joint space, within the limits.
+
+        dq = dt q_rate + K dt (q_ref - q_hat), each entry rate-limited, then
+        each section's bending vector kept inside the polygonal cone's inscribed
+        circle; the motor stroke and rate are enforced by the robot and ruckig.
+        """
+        ik = self.exp.ik
+        k = min(ik.position_gain * self.dt, 1.0)
+        dq = self.dt * ref.q_rate + k * (ref.q - self._estimate_q())
+        lim = ik.q_rate_max * self.dt
+        np.clip(dq, -lim, lim, out=dq)
+        q = self.q_cmd + dq
+        for i, cap in enumerate(self._cone):
+            th = math.hypot(q[2 * i], q[2 * i + 1])
+            if th > cap:
+                q[2 * i : 2 * i + 2] *= cap / th
+        np.multiply(q - self.q_cmd, 1.0 / self.dt, out=self.q_rate)
+        self.q_cmd = q
 
     def _set_payload(self, kg: float) -> None:
         setter = getattr(self.robot, "set_payload", None)

@@ -65,20 +65,55 @@ def build_report(exp: Experiment, backend: str, run_dir: Path, res: LoopResult,
                          res.max_bend_rad.items()},
     }
     if res.segments:
-        report["segments"] = [
+        segs = [
             {
                 "name": s.name,
                 "start_s": s.start,
                 "end_s": s.end,
-                "payload_kg": s.payload_kg,
+                "payload_kg": s.payload_kg if s.payload_kg >= 0.0 else exp.payload_kg,
                 "tracking": s.stats.tracking_block(),
                 "estimation": s.stats.estimation_block(),
             }
             for s in res.segments
         ]
+        key = "cycles" if "cycles" in exp.extra else "stages"
+        report[key] = segs
+        if key == "cycles":
+            report["trend"] = cycle_trend(segs)
     if extra:
         report.update(extra)
     return report
+
+
+def cycle_trend(cycles: list[dict[str, Any]]) -> dict[str, Any]:
+    """Growth over repeated cycles: last/first ratio and slope per cycle.
+
+    Args:
+        cycles: The report's ``cycles`` entries.
+
+    Returns:
+        Per estimator (tip RMSE) and for tracking roll/pitch RMS: first, last,
+        ``last_over_first`` and ``slope_per_cycle`` (least squares).
+    """
+    out: dict[str, Any] = {}
+    series: dict[str, list[float | None]] = {}
+    for c in cycles:
+        for name, e in c["estimation"].items():
+            series.setdefault(f"estimation.{name}.tip_rmse_mm", []).append(e["tip_rmse_mm"])
+        for k in ("tip_rmse_mm", "roll_rms_deg", "pitch_rms_deg"):
+            series.setdefault(f"tracking.{k}", []).append(c["tracking"][k])
+    for key, vals in series.items():
+        v = np.array([np.nan if x is None else x for x in vals], float)
+        ok = np.isfinite(v)
+        if ok.sum() < 2:
+            continue
+        idx = np.arange(len(v))[ok]
+        slope = float(np.polyfit(idx, v[ok], 1)[0])
+        first, last = float(v[ok][0]), float(v[ok][-1])
+        out[key] = {"first": _r(first), "last": _r(last),
+                    "last_over_first": _r(last / first) if first > 0 else None,
+                    "slope_per_cycle": _r(slope)}
+    return out
 
 
 def _r(x: float) -> float | None:
