@@ -341,13 +341,14 @@ def run_checks(args: argparse.Namespace) -> dict[str, Any]:
             "mocap_rate_hz": cfg.mocap.rate_hz,
         },
     }
+    # timing first: it is the check most sensitive to other load on the machine
+    rtf = real_time_factor(desc, cfg, args.rtf_seconds, args.seed)
+    res["real_time_factor"] = rtf["real_time_factor"]
+    res["real_time"] = rtf
     res["pcc_agreement"] = pcc_agreement(desc, cfg, args.pcc_configs, args.seed, args.settle)
     res["sorosim"] = sorosim_check(args.sorosim_data, args.sorosim_shapes)
     res["payload_sag"] = payload_sag(desc, cfg, args.seed, args.settle)
     res["imu"] = imu_allan_check(cfg.imu, seconds=args.imu_seconds, seed=args.seed)
-    rtf = real_time_factor(desc, cfg, args.rtf_seconds, args.seed)
-    res["real_time_factor"] = rtf["real_time_factor"]
-    res["real_time"] = rtf
     if not args.no_timestep_study:
         res["timestep_study"] = timestep_study(desc, cfg, args.seed)
     return res
