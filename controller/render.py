@@ -160,7 +160,7 @@ def load_report(run_dir: Path) -> dict[str, Any]:
                             "tip_rmse_mm / tip_max_mm")
     if not isinstance(report["health"], dict):
         raise DataError(f"{path}: malformed report, 'health' is not an object")
-    segs = report.get("segments", [])
+    segs = _segments(report)
     if not isinstance(segs, list) or not all(isinstance(s, dict) and {"name", "start_s", "end_s"}
                                              <= set(s) for s in segs):
         raise DataError(f"{path}: malformed report, 'segments' must be a list of objects "
@@ -233,7 +233,7 @@ def payload_stages(report: Mapping[str, Any]) -> list[Stage]:
     """
     current = float(report.get("payload_kg") or 0.0)
     out: list[Stage] = []
-    for s in report.get("segments", []):
+    for s in _segments(report):
         if _CYCLE_NAME.match(str(s["name"])):
             continue
         kg = s.get("payload_kg")
@@ -251,7 +251,7 @@ def payload_stages(report: Mapping[str, Any]) -> list[Stage]:
 
 def cycle_segments(report: Mapping[str, Any]) -> list[tuple[float, float]]:
     """(start, end) [s] of the report's cycles (segments named ``cycle N``)."""
-    return [(float(s["start_s"]), float(s["end_s"])) for s in report.get("segments", [])
+    return [(float(s["start_s"]), float(s["end_s"])) for s in _segments(report)
             if _CYCLE_NAME.match(str(s["name"]))]
 
 
@@ -375,3 +375,8 @@ def _ordered(names: Sequence[str]) -> list[str]:
 
 def _num(x: Any) -> float:
     return math.nan if x is None else float(x)
+
+
+def _segments(report: dict[str, Any]) -> list[dict[str, Any]]:
+    """The report's scored slices: payload ``stages`` or durability ``cycles``."""
+    return list(report.get("stages", [])) + list(report.get("cycles", []))

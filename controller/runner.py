@@ -125,7 +125,7 @@ def build_segments(exp: Experiment) -> list[Segment]:
         period = c.number("period", lo=0.0, lo_open=True)
         offset = c.number("offset", 0.0, lo=0.0)
         c.finish()
-        segs += [Segment(f"cycle {i + 1}", offset + i * period, offset + (i + 1) * period)
+        segs += [Segment(f"cycle {i + 1}", offset + i * period, offset + (i + 1) * period, -1.0)
                  for i in range(count)]
     return segs
 

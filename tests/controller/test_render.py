@@ -60,7 +60,8 @@ def make_report(name: str, kind: str, duration: float, payload_kg: float = 0.0,
         "max_bend_deg": {k: [10.0, 12.0, 14.0] for k in NAMES},
     }
     if segments is not None:
-        rep["segments"] = segments
+        cycles = bool(segments) and str(segments[0]["name"]).startswith("cycle")
+        rep["cycles" if cycles else "stages"] = segments
     rep.update(over)
     return rep
 
