@@ -172,7 +172,9 @@ def trajectory_overlay(t: ArrayLike, ref: ArrayLike, truth: ArrayLike,
     if np.isfinite(r).any():
         lines.insert(0, f"truth: RMSE {_rmse(np.linalg.norm(g - r, axis=1)):.1f} mm vs reference")
     fig.axes[1].legend(loc="best", fontsize=8)
-    fig.suptitle(f"{title}  ({tt[-1] - tt[0]:.1f} s)\n" + "; ".join(lines), fontsize=10)
+    half = (len(lines) + 1) // 2  # two lines of figures, so four estimators fit the width
+    fig.suptitle(f"{title}  ({tt[-1] - tt[0]:.1f} s)\n" + "; ".join(lines[:half]) + "\n"
+                 + "; ".join(lines[half:]), fontsize=9)
     return _save(fig, path)
 
 
