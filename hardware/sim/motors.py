@@ -52,13 +52,14 @@ from hardware.description import Motors
 Array = NDArray[np.float64]
 
 
-def _drive_function(n_m: int, n_t: int, limits: Motors, bandwidth: float, dt: float,
-                    half_play: float, lsb: float, winding: Array, rest: Array,
+def _drive_function(n_m: int, n_t: int, n_v: int, limits: Motors, bandwidth: float,
+                    dt: float, half_play: float, lsb: float, winding: Array, rest: Array,
                     stiffness: Array, stick: Array, friction: float) -> ca.Function:
-    """The one-step map (target, state, L) -> (new state, ctrl, encoder)."""
+    """The one-step map (target, state, L, qvel) -> (new state, ctrl, encoder, |qvel|^2)."""
     tgt = ca.SX.sym("target", n_m)
     s = ca.SX.sym("state", 3 * n_m + n_t)
     length = ca.SX.sym("length", n_t)
+    qvel = ca.SX.sym("qvel", n_v)
     x, v, sp = s[:n_m], s[n_m : 2 * n_m], s[2 * n_m : 3 * n_m]
     anchor = s[3 * n_m :]
     e = tgt - x
@@ -75,8 +76,8 @@ def _drive_function(n_m: int, n_t: int, limits: Motors, bandwidth: float, dt: fl
     cable = ca.DM(rest) + ca.DM(winding) @ sp1
     ctrl = (k * cable + sig * a1) / (k + sig)
     enc = ca.floor(x1 / lsb + 0.5) * lsb if lsb > 0.0 else x1
-    return ca.Function("tendon_drive", [tgt, s, length],
-                       [ca.vertcat(x1, v1, sp1, a1), ctrl, enc])
+    return ca.Function("tendon_drive", [tgt, s, length, qvel],
+                       [ca.vertcat(x1, v1, sp1, a1), ctrl, enc, ca.sumsqr(qvel)])
 
 
 class TendonDrive:
@@ -94,13 +95,17 @@ class TendonDrive:
         length: The tendon path lengths L, read at each step (bind MuJoCo's
             ``data.ten_length``) [m].
         ctrl: Where the cable rest lengths are written (bind ``data.ctrl``) [m].
+        qvel: The plant's joint velocities (bind ``data.qvel``); each step
+            also reports their squared norm in :attr:`qvel_sq`, a free
+            divergence check [rad^2/s^2].
         backlash: Whether the gear backlash is modelled.
         quantize: Whether the encoder rounds to whole counts.
     """
 
     def __init__(self, limits: Motors, bandwidth: float, dt: float, winding: Array,
                  rest: Array, stiffness: Array, stick: Array, friction: float, length: Array,
-                 ctrl: Array, backlash: bool = True, quantize: bool = True) -> None:
+                 ctrl: Array, qvel: Array, backlash: bool = True,
+                 quantize: bool = True) -> None:
         n_t, n_m = winding.shape
         self.n = n_m
         self.n_tendons = n_t
@@ -108,12 +113,14 @@ class TendonDrive:
         self.dt = dt
         self.half_play = 0.5 * limits.backlash if backlash else 0.0
         self.lsb = 2.0 * math.pi / limits.encoder_counts if quantize else 0.0
-        for name, a in (("length", length), ("ctrl", ctrl)):
-            if a.shape != (n_t,) or a.dtype != np.float64 or not a.flags.c_contiguous:
-                raise ValueError(f"{name} must be a contiguous float64 array of shape ({n_t},)")
+        for name, a, n in (("length", length, n_t), ("ctrl", ctrl, n_t),
+                           ("qvel", qvel, qvel.size)):
+            if a.shape != (n,) or a.dtype != np.float64 or not a.flags.c_contiguous:
+                raise ValueError(f"{name} must be a contiguous float64 array of shape ({n},)")
         self._k = np.asarray(stiffness, dtype=float).copy()
         self._sigma = np.asarray(stick, dtype=float).copy()
-        self._fun = _drive_function(n_m, n_t, limits, bandwidth, dt, self.half_play, self.lsb,
+        self._fun = _drive_function(n_m, n_t, qvel.size, limits, bandwidth, dt, self.half_play,
+                                    self.lsb,
                                     np.asarray(winding, float), np.asarray(rest, float),
                                     self._k, self._sigma, friction)
         self._rest = np.asarray(rest, dtype=float).copy()
@@ -121,15 +128,18 @@ class TendonDrive:
         self._state = np.zeros(3 * n_m + n_t)
         self._new = np.zeros_like(self._state)
         self._enc = np.zeros(n_m)
+        #: Squared norm of the plant's qvel at the last step [rad^2/s^2].
+        self.qvel_sq = np.zeros(1)
         self._length = length
         self._ctrl = ctrl
         self._buf, self._eval = self._fun.buffer()
         # the stubs want (index, buffer, size); the runtime takes a memoryview
-        for i, a in enumerate((self.target, self._state, length)):
+        for i, a in enumerate((self.target, self._state, length, qvel)):
             self._buf.set_arg(i, memoryview(a))  # type: ignore[call-arg,arg-type]
         self._buf.set_res(0, memoryview(self._new))  # type: ignore[call-arg,arg-type]
         self._buf.set_res(1, memoryview(ctrl))  # type: ignore[call-arg,arg-type]
         self._buf.set_res(2, memoryview(self._enc))  # type: ignore[call-arg,arg-type]
+        self._buf.set_res(3, memoryview(self.qvel_sq))  # type: ignore[call-arg,arg-type]
 
     # state views
     @property

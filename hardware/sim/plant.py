@@ -104,7 +104,7 @@ class SimRobot(Robot):
         self.motors = TendonDrive(desc.motors, ms.servo_bandwidth, self._dt,
                                   self.plant.winding, self.plant.rest_ctrl,
                                   self.plant.tendon_stiffness, self.plant.stick_stiffness,
-                                  tc.frictionloss, d.ten_length, d.ctrl,
+                                  tc.frictionloss, d.ten_length, d.ctrl, d.qvel,
                                   ms.backlash, ms.quantize_encoder)
         # preallocated views into MuJoCo's arrays (valid for the life of self.data)
         self._qvel = d.qvel
@@ -160,13 +160,10 @@ class SimRobot(Robot):
         Raises:
             SimulationError: If the plant diverged, or before ``connect``.
         """
-        self._require()
-        frame = SensorFrame(
-            t=self.data.time,
-            imu=tuple(self._imu_buf),
-            motor_angles=self.motors.encoder(),
-            truth=tuple(self._truth_buf),
-        )
+        if not self.connected or self._diverged is not None:
+            self._require()
+        frame = SensorFrame(self.data.time, tuple(self._imu_buf), self.motors.encoder(),
+                            tuple(self._truth_buf))
         self._imu_buf.clear()
         self._truth_buf.clear()
         return frame
@@ -184,23 +181,31 @@ class SimRobot(Robot):
             TdcrError: If the command holds NaN/inf or has the wrong size.
             SimulationError: If the plant diverges (the time is named).
         """
-        self._require()
+        if not self.connected or self._diverged is not None:
+            self._require()
         applied = self._clamp(cmd)
         self.motors.set_target(applied.angles)
         m, d = self.model, self.data
         imu, mocap = self.imu, self.mocap
         step_drive = self.motors.step
+        qvel_sq = self.motors.qvel_sq
         for _ in range(self._substeps):
             step_drive()
             t = d.time
+            # the drive measured |qvel|^2 of the state about to be stepped: every
+            # sample of this step comes from a checked state (or is NaN, which
+            # the IMU model refuses)
+            if not qvel_sq[0] < _HUGE:  # also catches NaN
+                self._check(t)
             if self._pushes:
                 self._apply_pushes(t)
             mujoco.mj_step(m, d)
             self._steps += 1
-            if not self._qvel.dot(self._qvel) < _HUGE:  # also catches NaN
-                self._check(t)
             if self._steps % self._imu_every == 0:
-                self._imu_buf.extend(imu.sample(t, self._gyro, self._acc))
+                try:
+                    self._imu_buf.extend(imu.sample(t, self._gyro, self._acc))
+                except SimulationError:  # NaN accelerations of a diverging step
+                    self._check(t, force=True)
             if mocap.due(t):
                 tip, disks = self._poses()
                 self._truth_buf.append(mocap.capture(t, tip, disks))
@@ -281,8 +286,13 @@ class SimRobot(Robot):
         return Push(disk, (float(f[0]), float(f[1]), float(f[2])), start_s, duration_s)
 
     def truth(self) -> GroundTruth:
-        """Exact current tip and disk poses in the base frame (for metrics)."""
+        """Exact current tip and disk poses in the base frame (for metrics).
+
+        Raises:
+            SimulationError: If the current state is not finite (a diverged plant).
+        """
         self._require(io=False)
+        self._check(float(self.data.time))
         mujoco.mj_kinematics(self.model, self.data)
         tip, disks = self._poses()
         return GroundTruth(float(self.data.time), tip, disks)
@@ -296,10 +306,10 @@ class SimRobot(Robot):
         if not (self.connected if io else hasattr(self, "imu")):
             raise SimulationError("SimRobot is not connected: call connect() first")
 
-    def _check(self, t: float) -> None:
+    def _check(self, t: float, force: bool = False) -> None:
+        # a NaN position makes the next velocities NaN: checking qvel is enough
         v2 = float(self._qvel.dot(self._qvel))
-        ok = math.isfinite(v2) and v2 < _HUGE and bool(np.all(np.isfinite(self.data.qpos)))
-        if not ok:
+        if force or not (math.isfinite(v2) and v2 < _HUGE):
             self._diverged = t
             raise SimulationError(
                 f"the plant diverged at t = {t:.4f} s (NaN or huge state, |qvel|^2 = {v2:.3g});"

@@ -149,6 +149,12 @@ def test_diverging_simulation_stops_with_a_clear_error_and_keeps_the_data(desc):
     # a fresh connect starts over
     r.connect()
     hold(r, np.zeros(desc.n_motors), 0.01)
+    # NaN forces: the accelerations (and the accelerometers) go NaN within the step
+    r.data.qfrc_applied[3] = np.nan
+    with pytest.raises(SimulationError, match=r"plant diverged at t = 0\.0100 s"):
+        r.write(MotorCommand(r.time, np.zeros(desc.n_motors)))
+    with pytest.raises(SimulationError, match="diverged"):
+        r.truth()
 
 
 def test_unstable_timestep_is_reported_not_returned(desc):
