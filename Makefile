@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: install
-	$(BIN)/tdcr imu-bench ../shared/data/broad/*.hdf5
+	$(BIN)/tdcr run track_circle
 
 lint: install
 	$(BIN)/ruff check .

@@ -80,14 +80,37 @@ def make_run_dir(out: Path, name: str) -> Path:
 
 
 def make_robot(exp: Experiment, desc: RobotDescription, opts: RunOptions) -> Robot:
-    """Build the robot backend of a run (not yet connected)."""
+    """Build the robot backend of a run (not yet connected).
+
+    ``sim`` is the MuJoCo plant in lockstep; ``virtual`` is the same plant behind
+    the emulated bridge on a pseudo-terminal, reached through pyserial (with the
+    experiment's ``[faults]``); ``serial`` is the bridge on ``opts.port``.
+    """
+    faults = exp.extra.get("faults")
+    if opts.backend in ("sim", "serial") and faults is not None:
+        raise ConfigError(exp.source, "faults", faults,
+                          "no [faults] table with --backend sim or serial (the virtual "
+                          "bridge injects them: --backend virtual)")
     if opts.backend == "sim":
         from hardware.sim.config import load_sim_config
         from hardware.sim.plant import SimRobot
 
         return SimRobot(desc, load_sim_config(exp.sim_file), seed=exp.seed)
-    raise ConfigError("--backend", "backend", opts.backend,
-                      "sim (virtual and serial arrive with the serial-link issue)")
+    if opts.backend == "virtual":
+        from hardware.sim.config import load_sim_config
+        from hardware.virtual_bridge import VirtualRobot, parse_faults
+
+        return VirtualRobot(desc, load_sim_config(exp.sim_file), seed=exp.seed,
+                            faults=parse_faults(faults, exp.source), baud=opts.baud)
+    if opts.backend == "serial":
+        from hardware.serial_link import SerialRobot
+
+        if not opts.port:
+            raise ConfigError("--port", "port", opts.port,
+                              "a serial port with --backend serial, e.g. --port /dev/ttyACM0 "
+                              "('tdcr ports' lists them)")
+        return SerialRobot(desc, opts.port, opts.baud)
+    raise ConfigError("--backend", "backend", opts.backend, " | ".join(BACKENDS))
 
 
 def build_reference(exp: Experiment, kin: Kinematics) -> Reference:
@@ -192,7 +215,12 @@ def run_experiment(exp: Experiment, opts: RunOptions) -> tuple[dict[str, Any], P
         shutil.copyfile(run_dir / "report.json", opts.json_path)
     if not opts.quiet:
         print(summary_table(report))
-        print(f"\nrun dir: {run_dir}")
+        print(f"\nrun dir:   {run_dir}")
+        rrd = run_dir / "recording.rrd"
+        if rrd.exists():
+            print(f"recording: {rrd}   (open it in the viewer: rerun {rrd})")
+        if report["plots"]:
+            print("plots:     " + ", ".join(str(run_dir / p) for p in report["plots"]))
     return report, run_dir
 
 
