@@ -190,6 +190,7 @@ class VirtualBridge:
             exercise the host's unwrapping).
         version: Protocol version announced in HELLO (another one emulates an
             incompatible firmware) [-].
+        hello_period_s: HELLO repetition period [s] (1 s in the protocol).
 
     Attributes:
         port: Path of the slave side, once :meth:`open` ran.
@@ -212,7 +213,8 @@ class VirtualBridge:
 
     def __init__(self, desc: RobotDescription, sim_config: SimConfig | None = None,
                  seed: int = 0, faults: FaultConfig | None = None, *, lockstep: bool = True,
-                 clock_offset_us: int = 0, version: int = PROTOCOL_VERSION) -> None:
+                 clock_offset_us: int = 0, version: int = PROTOCOL_VERSION,
+                 hello_period_s: float = HELLO_US * 1e-6) -> None:
         self.desc = desc
         self.sim = SimRobot(desc, sim_config, seed)
         self.faults = faults if faults is not None else FaultConfig()
@@ -227,6 +229,7 @@ class VirtualBridge:
             float(np.float32(cfg.imu.accel_lsb)), float(np.float32(cfg.imu.gyro_lsb)),
             float(np.float32(CURRENT_SCALE)))
         self._version = version
+        self._hello_us = max(1, int(round(hello_period_s * 1e6)))
         self._inv_acc = 1.0 / self.hello.accel_scale
         self._inv_gyro = 1.0 / self.hello.gyro_scale
         self.port: str | None = None
@@ -274,7 +277,7 @@ class VirtualBridge:
         self.trip_times: list[float] = []
         self._host_hb_us = 0
         self._next_hb_us = 0
-        self._next_hello_us = HELLO_US
+        self._next_hello_us = 0
         self._next_report_us = 0
         self._next_wd_repeat_us = 0
         self._next_imu_fault_us = 0
@@ -403,15 +406,22 @@ class VirtualBridge:
         # next command comes within LOCKSTEP_PATIENCE_S.
         paused = lockstep
         next_due = time.monotonic()
-        self._emit(self.hello)
-        self._emit(self._state_frame(self._now_us(), self._target))
+        hello_every = self._hello_us * 1e-6
+        next_hello = next_due  # while the clock waits for a first command: wall time
         while not self._stop:
             while self._calls:
                 self._run_call(*self._calls.popleft())
             now = time.monotonic()
+            if self._last_any_cmd == -math.inf and now >= next_hello:
+                self._emit(self.hello)  # boot, then repeated until the clock starts
+                self._emit(self._state_frame(self._now_us(), self._target))
+                self._next_hello_us = self._now_us() + self._hello_us
+                next_hello = now + hello_every
+                self._flush()
             if paused:
                 timeout = min(self._last_any_cmd + LOCKSTEP_PATIENCE_S - now,
-                              LOCKSTEP_PATIENCE_S)
+                              next_hello - now if self._last_any_cmd == -math.inf
+                              else LOCKSTEP_PATIENCE_S)
             else:
                 timeout = next_due - now
             if not lockstep and not self.latched:
@@ -567,7 +577,7 @@ class VirtualBridge:
             self._next_hb_us = now_us + REPORT_US
         if now_us >= self._next_hello_us:
             self._emit(self.hello)
-            self._next_hello_us = now_us + HELLO_US
+            self._next_hello_us = now_us + self._hello_us
         if now_us >= self._next_report_us:
             rej = self._dec.rejected
             if rej > self._rx_reported:
@@ -611,7 +621,7 @@ class VirtualBridge:
             return
         if self._corrupt_in >= 0:
             data = self._corrupt(data)
-        if fc.latency_s > 0.0 or fc.jitter_s > 0.0:
+        if (fc.latency_s > 0.0 or fc.jitter_s > 0.0) and self._last_any_cmd > -math.inf:
             rel = self.sim.time + fc.latency_s + fc.jitter_s * self._rng.random()
             rel = max(rel, self._last_release)  # FIFO: a serial link does not reorder
             self._last_release = rel
