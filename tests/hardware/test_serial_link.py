@@ -84,6 +84,7 @@ def test_lost_imu_frames_are_counted_from_the_gaps(desc):
     try:
         frames = run_ticks(r, 500)
         lost = r.bridge.imu_frames_lost
+        assert r.link is not None
         stats = r.link.stats()
     finally:
         r.close()
@@ -102,6 +103,7 @@ def test_corrupted_bytes_never_reach_the_estimators(desc):
         r.connect()
         try:
             frames = run_ticks(r, 400, np.full(desc.n_motors, 0.1))
+            assert r.link is not None
             return frames, r.link.stats(), r.bridge.bytes_corrupted
         finally:
             r.close()
@@ -247,23 +249,23 @@ def test_open_error_lines(monkeypatch):
 
 def test_wrong_protocol_version(desc):
     b = VirtualBridge(desc, version=2, hello_period_s=0.05)
-    b.start()
+    port = b.start()
     try:
         with pytest.raises(LinkError, match=r"speaks bridge protocol version 2; "
                                              r"this host speaks version 1"):
-            SerialRobot(desc, b.port, hello_timeout_s=2.5).connect()
+            SerialRobot(desc, port, hello_timeout_s=2.5).connect()
     finally:
         b.stop()
 
 
 def test_wrong_counts(desc):
     b = VirtualBridge(desc, hello_period_s=0.05)
-    b.start()
+    port = b.start()
     try:
         other = make_robot(n_sections=2)
         with pytest.raises(LinkError, match=r"has 3 IMUs and 6 motors; the robot description "
                                              r"expects 2 and 4"):
-            SerialRobot(other, b.port, hello_timeout_s=2.5).connect()
+            SerialRobot(other, port, hello_timeout_s=2.5).connect()
     finally:
         b.stop()
 
