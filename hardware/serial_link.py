@@ -519,7 +519,7 @@ class SerialLink:
         clock = self._clock
         for seq, f in frames:
             last = self._last_seq
-            if last is not None:
+            if last is not None and self.hello is not None:  # counted from HELLO on
                 gap = (seq - last - 1) & 0xFFFF
                 if gap:
                     if gap < 0x8000:

@@ -408,15 +408,20 @@ class VirtualBridge:
         next_due = time.monotonic()
         hello_every = self._hello_us * 1e-6
         next_hello = next_due  # while the clock waits for a first command: wall time
+        booted = False
         while not self._stop:
             while self._calls:
                 self._run_call(*self._calls.popleft())
             now = time.monotonic()
-            if self._last_any_cmd == -math.inf and now >= next_hello:
-                self._emit(self.hello)  # boot, then repeated until the clock starts
+            if not booted or (lockstep and self._last_any_cmd == -math.inf
+                              and now >= next_hello):
+                # Boot; in lockstep repeated (wall clock) until the first command starts
+                # the device's clock, which then sends HELLO itself.
+                self._emit(self.hello)
                 self._emit(self._state_frame(self._now_us(), self._target))
                 self._next_hello_us = self._now_us() + self._hello_us
                 next_hello = now + hello_every
+                booted = True
                 self._flush()
             if paused:
                 timeout = min(self._last_any_cmd + LOCKSTEP_PATIENCE_S - now,

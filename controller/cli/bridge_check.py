@@ -98,6 +98,16 @@ def run(args: argparse.Namespace) -> int:
             bridge.stop()
 
 
+def _count(link: SerialLink, imu: list[_Stream], delays: list[float], t0: float,
+           t_end: float) -> None:
+    """Add the samples received in [t0, t_end] (host clock) to the per-IMU counts."""
+    samples, _ = link.take()
+    for i, tu, _g, _a, rx in samples:
+        if t0 <= rx <= t_end:
+            imu[i].add(tu)
+            delays.append(rx * 1e6 - tu)
+
+
 def _listen(link: SerialLink, hello: Any, args: argparse.Namespace, name: str) -> int:
     print(f"bridge-check {name} at {args.baud} baud")
     print(f"device: protocol {hello.version}, {hello.n_imus} IMUs at {hello.imu_rate_hz} Hz, "
@@ -122,14 +132,8 @@ def _listen(link: SerialLink, hello: Any, args: argparse.Namespace, name: str) -
         except Exception:  # noqa: BLE001 - a dead port is reported below
             break
         time.sleep(min(0.05, max(0.0, t_end - now)))
-        samples, _ = link.take()
-        for i, tu, _g, _a, rx in samples:
-            imu[i].add(tu)
-            delays.append(rx * 1e6 - tu)
-    samples, _ = link.take()
-    for i, tu, _g, _a, rx in samples:
-        imu[i].add(tu)
-        delays.append(rx * 1e6 - tu)
+        _count(link, imu, delays, t0, t_end)
+    _count(link, imu, delays, t0, t_end)
     span = min(time.monotonic(), t_end) - t0
     s1 = link.stats()
     for i in range(hello.n_imus):
