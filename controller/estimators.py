@@ -9,8 +9,12 @@ Every run (and every replay) compares them on identical data:
 - ``fused``: one PCC-constrained filter over all IMUs with gyro-bias states and
   a weak tendon prior (:mod:`estimation.fused`).
 
-The bank calibrates both multi-IMU steps from the straight static window at
-start-up (mean accelerometer reading per IMU and the filters' orientations).
+The bank calibrates every estimator from the straight static window at
+start-up: the mean accelerometer reading per IMU and the filters' orientations
+give the mounting tilts and initial yaws, and the mean gyro reading gives each
+gyro's start-up offset, which is removed from every later sample fed to the
+per-IMU filters (as IMU drivers do; the filters themselves are unchanged, and
+the fused estimator takes it as its initial bias state).
 """
 
 from __future__ import annotations
@@ -61,6 +65,8 @@ class EstimatorBank:
         self._acc = np.zeros((n, 3))
         self._valid = np.zeros(n, dtype=bool)
         self._gyro_sum = np.zeros((n, 3))
+        self.gyro_offset = np.zeros((n, 3))
+        self._g = np.zeros(3)
         self._quats_paper = np.zeros((n, 4))
         self._quats_tdcr = np.zeros((n, 4))
         self._last_t = np.full(n, np.nan)
@@ -93,8 +99,11 @@ class EstimatorBank:
             dt = s.t - last[i] if last[i] == last[i] else self._dt0
             if not dt > 0.0:
                 dt = self._dt0
-            ok = self.tdcr_filters[i].update(s.gyro, s.acc, dt)
-            self.paper_filters[i].update(s.gyro, s.acc, dt)
+            g = self._g
+            g[:] = s.gyro
+            g -= self.gyro_offset[i]
+            ok = self.tdcr_filters[i].update(g, s.acc, dt)
+            self.paper_filters[i].update(g, s.acc, dt)
             if not ok:
                 self.samples_rejected += 1
                 continue
@@ -139,5 +148,6 @@ class EstimatorBank:
         self.paper_shape.calibrate(self._quats_paper, mean_acc)
         self.tdcr_shape.calibrate(self._quats_tdcr, mean_acc)
         self.fused.calibrate(mean_acc, mean_gyro, self._alpha_last)
+        self.gyro_offset[:] = mean_gyro
         self.calibrated = True
         self._shapes()
