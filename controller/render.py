@@ -377,6 +377,6 @@ def _num(x: Any) -> float:
     return math.nan if x is None else float(x)
 
 
-def _segments(report: dict[str, Any]) -> list[dict[str, Any]]:
+def _segments(report: Mapping[str, Any]) -> list[dict[str, Any]]:
     """The report's scored slices: payload ``stages`` or durability ``cycles``."""
     return list(report.get("stages", [])) + list(report.get("cycles", []))

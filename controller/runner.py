@@ -59,7 +59,7 @@ class RunOptions:
     out: Path = Path("runs")
     json_path: Path | None = None
     port: str | None = None
-    baud: int = 2_000_000
+    baud: int = 3_000_000
     progress: bool = True
     quiet: bool = False
     telemetry: bool = True

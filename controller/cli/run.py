@@ -26,7 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", type=Path, default=None, metavar="PATH",
                    help="also copy report.json to PATH")
     p.add_argument("--port", default=None, help="serial port (--backend serial)")
-    p.add_argument("--baud", type=int, default=2_000_000, help="baud rate (--backend serial)")
+    p.add_argument("--baud", type=int, default=3_000_000,
+                   help="baud rate (--backend serial; the protocol needs >= 2.5 Mbaud)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-telemetry", action="store_true", help="write no rerun recording")
     p.add_argument("--spawn", action="store_true",
