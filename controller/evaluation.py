@@ -32,41 +32,61 @@ from trajectories.base import Reference
 Array = NDArray[np.float64]
 
 
-@dataclass
 class Trace:
-    """Decimated series for plots (about 50 Hz).
+    """Decimated series for plots (about 50 Hz), in one growable float64 buffer.
 
-    Attributes:
-        t: Reference time [s].
-        ref: Reference tip position (NaN when none) [m].
-        ref_rp: Reference roll/pitch (NaN when none) [rad].
-        truth: Truth tip position [m].
-        truth_rp: Truth tip roll/pitch [rad].
-        est: Per estimator, tip position [m].
-        err: Per estimator, tip error against truth [m].
-        payload_kg: Payload at that time [kg].
+    A row is t, ref (3), ref_rp (2), truth (3), truth_rp (2), payload, then per
+    estimator its tip (3) and error (1): about 27 floats, so an 1800 s run's
+    trace stays near 20 MB.
+
+    Args:
+        estimators: Estimator names, in column order.
     """
 
-    t: list[float] = field(default_factory=list)
-    ref: list[Array] = field(default_factory=list)
-    ref_rp: list[Array] = field(default_factory=list)
-    truth: list[Array] = field(default_factory=list)
-    truth_rp: list[Array] = field(default_factory=list)
-    est: dict[str, list[Array]] = field(default_factory=dict)
-    err: dict[str, list[float]] = field(default_factory=dict)
-    payload_kg: list[float] = field(default_factory=list)
+    _BASE = 12  # t, ref 3, ref_rp 2, truth 3, truth_rp 2, payload
+
+    def __init__(self, estimators: Sequence[str]) -> None:
+        self.names = tuple(estimators)
+        self.width = self._BASE + 4 * len(self.names)
+        self._buf = np.empty((1024, self.width))
+        self.n = 0
+
+    def add(self, t: float, ref: Array | None, ref_rp: Array | None, truth: Array,
+            truth_rp: Sequence[float], payload_kg: float, est: dict[str, Array],
+            err: dict[str, float]) -> None:
+        """Append one row (None references are stored as NaN)."""
+        if self.n == self._buf.shape[0]:
+            self._buf = np.concatenate([self._buf, np.empty_like(self._buf)])
+        r = self._buf[self.n]
+        r[0] = t
+        r[1:4] = np.nan if ref is None else ref
+        r[4:6] = np.nan if ref_rp is None else ref_rp
+        r[6:9] = truth
+        r[9:11] = truth_rp
+        r[11] = payload_kg
+        for i, name in enumerate(self.names):
+            c = self._BASE + 4 * i
+            r[c:c + 3] = est[name]
+            r[c + 3] = err[name]
+        self.n += 1
+
+    def __len__(self) -> int:
+        return self.n
 
     def arrays(self) -> dict[str, Any]:
-        """The trace as numpy arrays."""
+        """The trace as numpy arrays (copies)."""
+        b = self._buf[: self.n]
+        base = self._BASE
         return {
-            "t": np.array(self.t),
-            "ref": np.array(self.ref).reshape(-1, 3),
-            "ref_rp": np.array(self.ref_rp).reshape(-1, 2),
-            "truth": np.array(self.truth).reshape(-1, 3),
-            "truth_rp": np.array(self.truth_rp).reshape(-1, 2),
-            "est": {k: np.array(v).reshape(-1, 3) for k, v in self.est.items()},
-            "err": {k: np.array(v) for k, v in self.err.items()},
-            "payload_kg": np.array(self.payload_kg),
+            "t": b[:, 0].copy(),
+            "ref": b[:, 1:4].copy(),
+            "ref_rp": b[:, 4:6].copy(),
+            "truth": b[:, 6:9].copy(),
+            "truth_rp": b[:, 9:11].copy(),
+            "est": {k: b[:, base + 4 * i: base + 4 * i + 3].copy()
+                    for i, k in enumerate(self.names)},
+            "err": {k: b[:, base + 4 * i + 3].copy() for i, k in enumerate(self.names)},
+            "payload_kg": b[:, 11].copy(),
         }
 
 
@@ -117,7 +137,7 @@ class Evaluator:
         self.stats = self._new_stats()
         for s in self.segments:
             s.stats = self._new_stats()
-        self.trace = Trace(est={k: [] for k in self.names}, err={k: [] for k in self.names})
+        self.trace = Trace(self.names)
         self._last_trace = -math.inf
         self._seg = 0
         self._prev: tuple[float, Array] | None = None
@@ -201,14 +221,5 @@ class Evaluator:
                     st.control_pitch.add(fb_rp[1] - pp)
         if tr - self._last_trace >= self.trace_period:
             self._last_trace = tr
-            tc = self.trace
-            tc.t.append(tr)
-            tc.ref.append(ref.position.copy() if ref.position is not None else np.full(3, np.nan))
-            tc.ref_rp.append(ref.roll_pitch.copy() if ref.roll_pitch is not None
-                             else np.full(2, np.nan))
-            tc.truth.append(truth_p)
-            tc.truth_rp.append(np.asarray(truth_rp))
-            for name in self.names:
-                tc.est[name].append(tips[name])
-                tc.err[name].append(float(np.linalg.norm(tips[name] - truth_p)))
-            tc.payload_kg.append(self.payload_kg)
+            self.trace.add(tr, ref.position, ref.roll_pitch, truth_p, truth_rp, self.payload_kg,
+                           tips, {k: float(np.linalg.norm(tips[k] - truth_p)) for k in self.names})

@@ -48,7 +48,7 @@ def test_closed_loop_tracks_a_circle_on_an_exact_robot(desc, feedback):
     # The published EKF follows its accelerometers within ~50 ms, so even the
     # gentle accelerations of this circle show in its estimate.
     assert est["paper"]["tip_rmse_mm"] < 10.0, est["paper"]
-    assert res.tick_s.size == res.ticks and res.trace.t
+    assert res.tick_s.size == res.ticks and len(res.trace) > 0
 
 
 def test_commands_never_exceed_motor_limits(desc):

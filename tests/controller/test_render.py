@@ -72,7 +72,7 @@ def make_trace(kind: str, duration: float, rate_hz: float = 50.0,
     """A Trace as the evaluator fills it: a circle, or an attitude sequence."""
     rng = np.random.default_rng(7)
     t = np.arange(0.0, duration, 1.0 / rate_hz)
-    tr = Trace(est={k: [] for k in NAMES}, err={k: [] for k in NAMES})
+    tr = Trace(NAMES)
     w = 2 * math.pi / 12.0
     for ti in t:
         if kind == "attitude":
@@ -90,17 +90,10 @@ def make_trace(kind: str, duration: float, rate_hz: float = 50.0,
         for start, m in payload_at or []:
             if ti >= start:
                 kg = m
-        tr.t.append(float(ti))
-        tr.ref.append(ref)
-        tr.ref_rp.append(rp)
-        tr.truth.append(truth)
-        tr.truth_rp.append(truth_rp)
-        tr.payload_kg.append(kg)
-        for k in NAMES:
-            p = truth + OFFSET[k] * (1 + 5 * kg) * np.array([1.0, 0.0, 0.0]) \
-                + rng.normal(0, 0.001, 3)
-            tr.est[k].append(p)
-            tr.err[k].append(float(np.linalg.norm(p - truth)))
+        est = {k: truth + OFFSET[k] * (1 + 5 * kg) * np.array([1.0, 0.0, 0.0])
+               + rng.normal(0, 0.001, 3) for k in NAMES}
+        tr.add(float(ti), ref, rp, truth, truth_rp, kg, est,
+               {k: float(np.linalg.norm(est[k] - truth)) for k in NAMES})
     return tr
 
 
@@ -235,8 +228,9 @@ def test_trace_round_trip_through_the_runner_writer(tmp_path):
     write_trace(tr, tmp_path / "trace.npz")
     back = render.load_trace(tmp_path)
     assert back.n == 100 and list(back.est) == list(NAMES)
-    np.testing.assert_array_equal(back.truth, np.array(tr.truth))
-    np.testing.assert_array_equal(back.err["fused"], np.array(tr.err["fused"]))
+    a = tr.arrays()
+    np.testing.assert_array_equal(back.truth, a["truth"])
+    np.testing.assert_array_equal(back.err["fused"], a["err"]["fused"])
 
 
 def test_missing_files_are_named(tmp_path):
