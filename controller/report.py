@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import resource
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +57,7 @@ def build_report(exp: Experiment, backend: str, run_dir: Path, res: LoopResult,
             "real_time_factor": _r(rtf),
             "wall_s": _r(res.wall_time),
             "ticks": res.ticks,
+            "peak_rss_mb": _r(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0),
         },
         "health": res.health,
         "ik": res.ik_summary,
