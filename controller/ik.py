@@ -53,17 +53,11 @@ holds the last command (dq = 0), sets ``ok`` False and is counted.
 
 from __future__ import annotations
 
-import hashlib
 import math
-import os
-import shutil
-import subprocess
-import tempfile
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import casadi as ca
@@ -72,7 +66,7 @@ import osqp
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
-from estimation.compiled import FastFunction
+from estimation.compiled import FastFunction, compile_native
 from estimation.kinematics import Kinematics
 from hardware.errors import ConfigError, SolverError
 from hardware.messages import Pose
@@ -505,32 +499,8 @@ def compile_c(fun: ca.Function) -> tuple[ca.Function, str]:
         (function, backend): the compiled function and ``"c"``, or ``fun``
         itself and ``"sx (<why>)"`` when no compiler or cache is usable.
     """
-    cc = shutil.which(os.environ.get("CC", "cc"))
-    if cc is None:
-        return fun, "sx (no C compiler)"
-    name = fun.name()
-    flags = ["-O2", "-fPIC", "-shared"]
-    try:
-        with tempfile.TemporaryDirectory() as tmp:
-            gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-            gen.add(fun)
-            gen.generate(tmp + os.sep)
-            src = Path(tmp, f"{name}.c").read_bytes()
-        digest = hashlib.sha256(src + " ".join([cc, *flags]).encode()).hexdigest()[:20]
-        cache = Path(os.environ.get("TDCR_CACHE_DIR") or Path.home() / ".cache" / "tdcr")
-        lib = cache / f"{name}_{digest}.so"
-        if not lib.exists():
-            cache.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=cache) as tmp:
-                c_file = Path(tmp, f"{name}.c")
-                c_file.write_bytes(src)
-                out = Path(tmp, f"{name}.so")
-                subprocess.run([cc, *flags, str(c_file), "-o", str(out)], check=True,
-                               capture_output=True, timeout=120)
-                os.replace(out, lib)  # atomic: concurrent builders agree
-        return ca.external(name, str(lib)), "c"
-    except (OSError, subprocess.SubprocessError, RuntimeError) as exc:
-        return fun, f"sx (C build failed: {type(exc).__name__})"
+    f, backend = compile_native(fun)
+    return f, backend.replace("vm", "sx", 1)
 
 
 class _Bound:

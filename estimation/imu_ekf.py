@@ -23,12 +23,7 @@ about three times slower.
 
 from __future__ import annotations
 
-import hashlib
 import math
-import os
-import shutil
-import subprocess
-import tempfile
 from dataclasses import dataclass, fields
 from typing import ClassVar
 
@@ -37,7 +32,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from estimation import quaternion as quat
-from estimation.compiled import FastFunction
+from estimation.compiled import FastFunction, compile_native
 from hardware.errors import ConfigError, DataError
 
 Array = NDArray[np.float64]
@@ -130,19 +125,8 @@ class _LowPass:
 # --------------------------------------------------------------------------- native code
 
 
-def _cache_dir() -> str:
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.environ.get("TDCR_CACHE_DIR") or os.path.join(base, "tdcr", "casadi")
-
-
 def native(fun: ca.Function) -> tuple[ca.Function, bool]:
-    """The same function as CasADi-generated C, compiled once and cached.
-
-    The C source is generated from ``fun``, compiled with the system C
-    compiler (``cc -O2``) into a shared library named after a hash of the
-    source, and loaded with ``casadi.external``; it is about three times
-    faster than CasADi's SX virtual machine. Without a compiler, when
-    compiling fails, or with ``TDCR_NO_NATIVE=1``, ``fun`` itself is returned.
+    """The same function as compiled C (``estimation.compiled.compile_native``).
 
     Args:
         fun: An SX function.
@@ -150,34 +134,8 @@ def native(fun: ca.Function) -> tuple[ca.Function, bool]:
     Returns:
         The function to call and whether it is native code.
     """
-    if os.environ.get("TDCR_NO_NATIVE") == "1":
-        return fun, False
-    cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
-    if cc is None:
-        return fun, False
-    name = fun.name()
-    gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-    gen.add(fun)
-    src = gen.dump()
-    digest = hashlib.sha256(src.encode()).hexdigest()[:20]
-    folder = _cache_dir()
-    lib = os.path.join(folder, f"{name}_{digest}.so")
-    try:
-        if not os.path.exists(lib):
-            os.makedirs(folder, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=folder) as tmp:
-                c_file = os.path.join(tmp, f"{name}.c")
-                with open(c_file, "w") as fh:
-                    fh.write(src)
-                so_tmp = os.path.join(tmp, "lib.so")
-                subprocess.run(
-                    [cc, "-O2", "-shared", "-fPIC", "-o", so_tmp, c_file],
-                    check=True, capture_output=True, timeout=120,
-                )  # fmt: skip
-                os.replace(so_tmp, lib)  # atomic: concurrent builders are safe
-        return ca.external(name, lib), True
-    except (OSError, subprocess.SubprocessError, RuntimeError):
-        return fun, False
+    f, backend = compile_native(fun)
+    return f, backend == "c"
 
 
 # --------------------------------------------------------------------------- base class
