@@ -148,7 +148,7 @@ def _header(name: str, timestep: float, gravity: Sequence[float]) -> list[str]:
         f'<mujoco model="{name}">',
         '<compiler angle="radian" autolimits="true"/>',
         f'<option timestep="{_f(timestep)}" integrator="implicitfast" '
-        f'gravity="{_v(gravity)}" jacobian="dense">',
+        f'gravity="{_v(gravity)}" jacobian="sparse">',
         '<flag contact="disable" autoreset="disable"/>',
         "</option>",
         '<default><geom contype="0" conaffinity="0" rgba="0.8 0.8 0.85 1"/>'
