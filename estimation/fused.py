@@ -71,6 +71,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from estimation.compiled import FastFunction
+from estimation.compiled import cache_dir as compiled_cache_dir
 from estimation.kinematics import Kinematics
 from estimation.multi_imu import tilt_between
 from hardware.description import RobotDescription
@@ -588,15 +589,13 @@ _CACHE: dict[tuple[str, str], tuple[ca.Function, str]] = {}
 
 
 def cache_dir() -> Path:
-    """Where compiled updates are kept (as :mod:`estimation.imu_ekf` does).
+    """Where compiled updates are kept (:func:`estimation.compiled.cache_dir`).
 
-    ``$TDCR_CACHE_DIR``, else ``$XDG_CACHE_HOME/tdcr/casadi`` or ``~/.cache/tdcr/casadi``.
+    Unlike :func:`estimation.compiled.compile_native`, the update is keyed by
+    a hash of its inputs rather than of its generated C, because generating the
+    C of this large function costs seconds at every construction.
     """
-    env = os.environ.get("TDCR_CACHE_DIR")
-    if env:
-        return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(base) / "tdcr" / "casadi"
+    return compiled_cache_dir()
 
 
 def _step_key(kin: Kinematics) -> str:
