@@ -162,7 +162,9 @@ class Kinematics:
             "jac_ends", [q], [ca.vertcat(*[self._ang_jac(r, q) for r in ends_r])], ["q"], ["Jw"]
         )
         roll = ca.atan2(tip_r[2, 1], tip_r[2, 2])
-        pitch = ca.asin(ca.fmin(ca.fmax(-tip_r[2, 0], -1.0), 1.0))
+        # atan2 form of asin(-R20): same value, but a finite derivative at
+        # pitch = +-90 deg (asin's is infinite there and poisoned the IK with NaN).
+        pitch = ca.atan2(-tip_r[2, 0], ca.sqrt(tip_r[2, 1] ** 2 + tip_r[2, 2] ** 2 + 1e-18))
         rp = ca.vertcat(roll, pitch)
         self.f_rp = ca.Function("rp", [q], [rp, ca.jacobian(rp, q)], ["q"], ["rp", "J"])
 

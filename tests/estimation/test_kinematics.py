@@ -209,3 +209,11 @@ def test_casadi_and_numpy_agree_on_random_configurations(kin, desc):
         pts = kin.backbone(q, per_section=5)
         pd, _ = kin.disk_frames(q)
         np.testing.assert_allclose(pts[1:], pd, atol=1e-13)
+
+
+def test_roll_pitch_jacobian_is_finite_at_ninety_degrees_pitch(kin):
+    # Bending the base section by 90 deg toward +x pitches the tip to 90 deg.
+    q = np.array([math.pi / 2, 0, 0, 0, 0, 0])
+    rp, jac = (np.asarray(x) for x in kin.f_rp(q))
+    assert rp.ravel()[1] == pytest.approx(math.pi / 2)
+    assert np.all(np.isfinite(jac))
