@@ -28,6 +28,7 @@ from estimation.kinematics import Kinematics
 from estimation.multi_imu import MultiImuShape
 from estimation.tendon import TendonEstimator
 from hardware.description import RobotDescription
+from hardware.errors import TdcrError
 from hardware.messages import SensorFrame
 
 Array = NDArray[np.float64]
@@ -135,8 +136,6 @@ class EstimatorBank:
         Raises:
             TdcrError: If an IMU gave no valid sample in the window.
         """
-        from hardware.errors import TdcrError
-
         for i in range(self.n):
             if self._acc_count[i] == 0:
                 raise TdcrError(f"IMU {i} gave no valid sample during the calibration window")

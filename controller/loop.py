@@ -113,12 +113,12 @@ def build_ik(kin: Kinematics, cfg: IkConfig, dt: float, reference_kind: str) -> 
         A set-up solver.
     """
     tasks: list[Task] = []
-    if reference_kind == "position" or cfg.attitude_weight == 0.0 and reference_kind != "attitude":
-        tasks.append(TipPositionTask(cfg.position_weight, cfg.position_gain))
     if reference_kind == "attitude":
         tasks.append(TipAttitudeTask(cfg.attitude_weight or 1.0e2, cfg.attitude_gain))
-    elif cfg.attitude_weight > 0.0:
-        tasks.append(TipAttitudeTask(cfg.attitude_weight, cfg.attitude_gain))
+    else:
+        tasks.append(TipPositionTask(cfg.position_weight, cfg.position_gain))
+        if cfg.attitude_weight > 0.0:
+            tasks.append(TipAttitudeTask(cfg.attitude_weight, cfg.attitude_gain))
     tasks.append(PostureTask(cfg.posture_weight, cfg.posture_gain))
     tasks.append(DampingTask(math.sqrt(cfg.damping)))
     limits: list[Limit] = [

@@ -14,7 +14,6 @@ from typing import Any
 
 import numpy as np
 
-from controller.estimators import ESTIMATORS
 from controller.experiments import Experiment
 from controller.loop import LoopResult
 from controller.metrics import percentiles_us
@@ -47,8 +46,7 @@ def build_report(exp: Experiment, backend: str, run_dir: Path, res: LoopResult,
         "seed": exp.seed,
         "payload_kg": exp.payload_kg,
         "tracking": res.stats.tracking_block(),
-        "estimation": {k: v for k, v in res.stats.estimation_block().items() if k in ESTIMATORS
-                       or k == "fused"},
+        "estimation": res.stats.estimation_block(),
         "timing": {
             "tick_us_median": _r(tick["median"]),
             "tick_us_p99": _r(tick["p99"]),

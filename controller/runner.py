@@ -30,6 +30,7 @@ from estimation.kinematics import Kinematics
 from hardware.description import RobotDescription, load_description
 from hardware.errors import ConfigError
 from hardware.interface import Robot
+from hardware.schema import Table
 from trajectories.base import Reference
 from trajectories.config import reference_from_table
 
@@ -115,8 +116,6 @@ def make_robot(exp: Experiment, desc: RobotDescription, opts: RunOptions) -> Rob
 
 def build_reference(exp: Experiment, kin: Kinematics) -> Reference:
     """The experiment's reference, starting from the straight pose's tip."""
-    from hardware.schema import Table
-
     start = kin.tip(np.zeros(kin.n_q))[0].tolist()
     return reference_from_table(Table(exp.reference, exp.source, "reference"),
                                 start_position=start)
@@ -129,8 +128,6 @@ def build_segments(exp: Experiment) -> list[Segment]:
     ``payload_kg`` (applied at its start on the sim; < 0 keeps the payload).
     ``[cycles]`` has ``count`` and ``period`` [s].
     """
-    from hardware.schema import Table
-
     segs: list[Segment] = []
     if "stages" in exp.extra:
         root = Table({"stages": exp.extra["stages"]}, exp.source)
