@@ -210,6 +210,11 @@ class PlantModel:
             pretension applied [m].
         winding: W (n_tendons x n_motors): ctrl = rest_ctrl + W @ spool [m/rad].
         first_mode: First bending frequency of the bare backbone [rad/s].
+        tendon_names: Name of every tendon, in tendon (and actuator) order.
+        tendon_paths: Site ids along every tendon, base to anchor.
+        bare_model: The same model without tendons and actuators (same
+            bodies, joints, sites, sensors, damping), stepped with
+            :class:`~hardware.sim.motors.TendonForces` in their place.
     """
 
     model: mujoco.MjModel
@@ -227,6 +232,8 @@ class PlantModel:
     winding: Array
     first_mode: float
     tendon_names: tuple[str, ...] = field(default=())
+    tendon_paths: tuple[tuple[int, ...], ...] = field(default=())
+    bare_model: mujoco.MjModel | None = None
 
 
 def _rotvec_quat(v: Sequence[float]) -> tuple[float, float, float, float]:
@@ -267,12 +274,16 @@ def winding_matrix(desc: RobotDescription) -> Array:
     return w
 
 
-def robot_mjcf(desc: RobotDescription, cfg: SimConfig) -> tuple[str, list[float]]:
+def robot_mjcf(desc: RobotDescription, cfg: SimConfig,
+               tendons_on: bool = True) -> tuple[str, list[float]]:
     """MJCF of the robot (see the module docstring).
 
     Args:
         desc: The robot description.
         cfg: The plant configuration.
+        tendons_on: False leaves out the spatial tendons and their actuators
+            (every body, joint, site and sensor stays, with the same ids): the
+            model :class:`~hardware.sim.motors.TendonForces` steps.
 
     Returns:
         (xml, free tendon length of each tendon from spool to anchor [m]).
@@ -363,6 +374,10 @@ def robot_mjcf(desc: RobotDescription, cfg: SimConfig) -> tuple[str, list[float]
     lines.append("</worldbody>")
 
     tc = cfg.tendons
+    free = [sum(sec.length for sec in secs[: s + 1]) + tc.lead_length for s, _ in tendons]
+    if not tendons_on:
+        lines.extend(_sensors(imu_sites))
+        return "\n".join(lines), free
     fl = tc.frictionloss if tc.friction_model == "frictionloss" else 0.0
     lines.append("<tendon>")
     for s, k in tendons:
@@ -370,7 +385,6 @@ def robot_mjcf(desc: RobotDescription, cfg: SimConfig) -> tuple[str, list[float]
         lines.append(f'<spatial name="t{s}_{k}" frictionloss="{_f(fl)}" '
                      f'width="0.0006">{sites}</spatial>')
     lines.append("</tendon>")
-    free = [sum(sec.length for sec in secs[: s + 1]) + tc.lead_length for s, _ in tendons]
     stick = 1.0 if tc.friction_model == "elastoplastic" and tc.frictionloss > 0.0 else 0.0
     lines.append("<actuator>")
     for (s, k), length in zip(tendons, free, strict=True):
@@ -380,14 +394,16 @@ def robot_mjcf(desc: RobotDescription, cfg: SimConfig) -> tuple[str, list[float]
             f'kv="{_f(tc.damping)}" forcerange="{_f(-tc.max_tension)} 0"/>'
         )
     lines.append("</actuator>")
-    lines.append("<sensor>")
-    for nm in imu_sites:
-        lines.append(f'<gyro name="{nm}_gyro" site="{nm}"/>')
-    for nm in imu_sites:
-        lines.append(f'<accelerometer name="{nm}_acc" site="{nm}"/>')
-    lines.append("</sensor>")
-    lines.append("</mujoco>")
+    lines.extend(_sensors(imu_sites))
     return "\n".join(lines), free
+
+
+def _sensors(imu_sites: Sequence[str]) -> list[str]:
+    lines = ["<sensor>"]
+    lines += [f'<gyro name="{nm}_gyro" site="{nm}"/>' for nm in imu_sites]
+    lines += [f'<accelerometer name="{nm}_acc" site="{nm}"/>' for nm in imu_sites]
+    lines += ["</sensor>", "</mujoco>"]
+    return lines
 
 
 def build_robot(desc: RobotDescription, cfg: SimConfig) -> PlantModel:
@@ -439,6 +455,20 @@ def build_robot(desc: RobotDescription, cfg: SimConfig) -> PlantModel:
     rest = np.array(data.ten_length) - tc.pretension / stiffness
     names = tuple(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_TENDON, i) or ""
                   for i in range(model.ntendon))
+    paths = []
+    for i in range(model.ntendon):
+        adr, num = int(model.tendon_adr[i]), int(model.tendon_num[i])
+        if np.any(model.wrap_type[adr : adr + num] != mujoco.mjtWrap.mjWRAP_SITE):
+            raise ConfigError(desc.source, "<generated MJCF>", names[i],
+                              "tendons routed through sites only")
+        paths.append(tuple(int(x) for x in model.wrap_objid[adr : adr + num]))
+    bare = mujoco.MjModel.from_xml_string(robot_mjcf(desc, cfg, tendons_on=False)[0])
+    same = (bare.nbody, bare.njnt, bare.nv, bare.nsite, bare.nsensor) == (
+        model.nbody, model.njnt, model.nv, model.nsite, model.nsensor)
+    if not same or np.any(bare.sensor_adr != model.sensor_adr):
+        raise ConfigError(desc.source, "<generated MJCF>", "tendon-free model",
+                          "the same bodies, joints, sites and sensors as the full model")
+    bare.dof_damping[:] = model.dof_damping
     return PlantModel(
         model=model, xml=xml, disk_bodies=tuple(disks), end_bodies=tuple(ends),
         tool_offset=desc.tool_offset, imu_sites=imu_sites,
@@ -446,6 +476,7 @@ def build_robot(desc: RobotDescription, cfg: SimConfig) -> PlantModel:
         payload_body=bid("payload"), tendon_stiffness=stiffness, stick_stiffness=stick,
         rest_ctrl=rest,
         winding=winding_matrix(desc), first_mode=omega1, tendon_names=names,
+        tendon_paths=tuple(paths), bare_model=bare,
     )
 
 

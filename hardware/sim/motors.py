@@ -41,7 +41,15 @@ numpy calls on tiny arrays costs some 20 us per physics step.
 
 from __future__ import annotations
 
+import hashlib
 import math
+import os
+import shutil
+import subprocess
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -188,3 +196,180 @@ class TendonDrive:
     def encoder(self) -> Array:
         """Encoder angle of every shaft after the last step [rad] (a new array)."""
         return self._enc.copy()
+
+
+def _tendon_function(model: Any, paths: Sequence[Sequence[int]]) -> ca.Function:
+    """The map (site_xpos, xmat, xanchor, ctrl) -> (qfrc, length, force) of the tendons.
+
+    ``model`` is the compiled robot model *with* its spatial tendons and
+    position actuators (one per tendon, in tendon order); ``paths`` the site
+    ids along each tendon.
+    """
+    nsite, nbody, njnt, nv = model.nsite, model.nbody, model.njnt, model.nv
+    xs = ca.SX.sym("site_xpos", 3 * nsite)
+    xm = ca.SX.sym("xmat", 9 * nbody)
+    xa = ca.SX.sym("xanchor", 3 * njnt)
+    n_t = len(paths)
+    ctrl = ca.SX.sym("ctrl", n_t)
+    site_body = model.site_bodyid
+    parent = model.body_parentid
+    qfrc: list[Any] = [ca.SX(0.0)] * nv
+    lengths, forces = [], []
+    for i, path in enumerate(paths):
+        length = ca.SX(0.0)
+        segs = []  # (direction/length pieces of the cross-joint segments)
+        for s0, s1 in zip(path[:-1], path[1:], strict=True):
+            p0 = xs[3 * s0 : 3 * s0 + 3]
+            p1 = xs[3 * s1 : 3 * s1 + 3]
+            dif = p1 - p0
+            dist = ca.sqrt(ca.dot(dif, dif))
+            length = length + dist
+            b0, b1 = int(site_body[s0]), int(site_body[s1])
+            if b0 == b1:
+                continue  # a rigid piece: no moment (as mj_tendon)
+            if parent[b1] == b0:
+                child, p, u = b1, p1, dif / dist
+            elif parent[b0] == b1:
+                child, p, u = b0, p0, -dif / dist
+            else:
+                raise ValueError(f"tendon {i}: sites {s0}, {s1} are on bodies that are not "
+                                 "parent and child")
+            if model.body_jntnum[child] != 1 or model.jnt_type[model.body_jntadr[child]] != 1:
+                raise ValueError(f"tendon {i}: body {child} is not joined by one ball joint")
+            segs.append((child, p, u))
+        # dL/dq of the ball joint's 3 dofs (rotations about the child body's
+        # axes, the columns of its xmat): col_k . ((p - anchor) x u); the
+        # ancestors' dofs move both ends rigidly and contribute nothing.
+        moment: list[tuple[int, Any]] = []
+        for child, p, u in segs:
+            j = int(model.body_jntadr[child])
+            c = xa[3 * j : 3 * j + 3]
+            w = ca.cross(p - c, u)
+            r = xm[9 * child : 9 * child + 9]
+            adr = int(model.jnt_dofadr[j])
+            for k in range(3):
+                moment.append((adr + k, r[k] * w[0] + r[3 + k] * w[1] + r[6 + k] * w[2]))
+        gain = float(model.actuator_gainprm[i, 0])
+        bias = float(model.actuator_biasprm[i, 1])
+        lo, hi = (float(x) for x in model.actuator_forcerange[i])
+        f = ca.fmin(ca.fmax(gain * ctrl[i] + bias * length, lo), hi)
+        for adr, jac in moment:
+            qfrc[adr] = qfrc[adr] + jac * f
+        lengths.append(length)
+        forces.append(f)
+    return ca.Function("tendon_forces", [xs, xm, xa, ctrl],
+                       [ca.vertcat(*qfrc), ca.vertcat(*lengths), ca.vertcat(*forces)])
+
+
+def compile_c(fun: ca.Function) -> ca.Function | None:
+    """``fun`` as CasADi-generated C, compiled once and cached by source hash.
+
+    The same scheme as ``estimation.compiled.compile_native`` (same cache
+    folder, ``$TDCR_CACHE_DIR``, and ``TDCR_NO_NATIVE=1`` to refuse), which
+    hardware may not import. Returns None without a C compiler or when the
+    build fails.
+    """
+    if os.environ.get("TDCR_NO_NATIVE") == "1":
+        return None
+    cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+    if cc is None:
+        return None
+    name = fun.name()
+    gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+    gen.add(fun)
+    src = gen.dump()
+    flags = ["-O2", "-shared", "-fPIC"]
+    digest = hashlib.sha256((src + " ".join([cc, *flags])).encode()).hexdigest()[:20]
+    env = os.environ.get("TDCR_CACHE_DIR")
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    folder = Path(env) if env else Path(base) / "tdcr" / "casadi"
+    lib = folder / f"{name}_{digest}.so"
+    try:
+        if not lib.exists():
+            folder.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=folder) as tmp:
+                c_file = Path(tmp, f"{name}.c")
+                c_file.write_text(src)
+                so_tmp = Path(tmp, "lib.so")
+                subprocess.run([cc, *flags, "-o", str(so_tmp), str(c_file)],
+                               check=True, capture_output=True, timeout=600)
+                os.replace(so_tmp, lib)  # atomic: concurrent builders are safe
+        return ca.external(name, str(lib))
+    except (OSError, subprocess.SubprocessError, RuntimeError):
+        return None
+
+
+class TendonForces:
+    """The spatial tendons and their tension-only actuators, outside MuJoCo.
+
+    MuJoCo's ``mj_tendon`` computes every tendon's Jacobian over all the dofs
+    of both bodies of every segment (about half of a plant step); but a
+    segment between a disk and its child only changes length with the ball
+    joint between them. This evaluates the same polyline lengths, the same
+    tension ``clip(kp ctrl - kp L, -max_tension, 0)`` and its generalised
+    force ``J^T tension`` in one compiled CasADi function (~ a few us) on a
+    model stepped *without* tendons and actuators, between ``mj_step1`` and
+    ``mj_step2``: the same equations, exact to rounding. Valid only while the
+    actuators add nothing to the implicit step (no cable damping, kv = 0) and
+    no tendon has MuJoCo frictionloss; :func:`supported` says so.
+
+    Args:
+        model: The robot model with its tendons and actuators (routing, gains).
+        paths: Site ids along each tendon.
+        site_xpos: ``data.site_xpos`` of the stepped model (same sites) [m].
+        xmat: ``data.xmat`` of the stepped model [-].
+        xanchor: ``data.xanchor`` of the stepped model [m].
+        ctrl: Actuator controls, the cable rest lengths (the drive's output) [m].
+        qfrc: Where the generalised tendon forces go (``data.qfrc_applied``) [N m].
+        native: Whether to compile to C (about 4 us per evaluation, against
+            25-40 us in CasADi's virtual machine, which is no faster than
+            MuJoCo's own tendons); :attr:`compiled` says whether it was.
+    """
+
+    def __init__(self, model: Any, paths: Sequence[Sequence[int]], site_xpos: Array,
+                 xmat: Array, xanchor: Array, ctrl: Array, qfrc: Array,
+                 native: bool = True) -> None:
+        n_t = len(paths)
+        #: Path length of every tendon at the last evaluation [m].
+        self.length = np.zeros(n_t)
+        #: Actuator force of every tendon (<= 0, a pull) at the last evaluation [N].
+        self.force = np.zeros(n_t)
+        fun = _tendon_function(model, paths)
+        c_fun = compile_c(fun) if native else None
+        #: Whether the function runs as compiled C.
+        self.compiled = c_fun is not None
+        self._fun = c_fun if c_fun is not None else fun
+        self._keep = (site_xpos, xmat, xanchor, ctrl, qfrc)
+        self._buf, self.evaluate = self._fun.buffer()
+        for i, a in enumerate((site_xpos, xmat, xanchor, ctrl)):
+            self._buf.set_arg(i, memoryview(a.reshape(-1)))  # type: ignore[call-arg,arg-type]
+        for i, a in enumerate((qfrc, self.length, self.force)):
+            self._buf.set_res(i, memoryview(a.reshape(-1)))  # type: ignore[call-arg,arg-type]
+
+
+def supported(model: Any) -> bool:
+    """Whether :class:`TendonForces` reproduces ``model``'s tendons exactly.
+
+    Needs one position actuator per tendon, in order, without velocity gain
+    (kv = 0: nothing in the implicit step), force-limited, and tendons with
+    no frictionloss, spring, damping, limit or armature.
+    """
+    nt = model.ntendon
+    if nt == 0 or model.nu != nt:
+        return False
+    for i in range(nt):
+        if model.actuator_trntype[i] != 3 or model.actuator_trnid[i, 0] != i:  # mjTRN_TENDON
+            return False
+        if model.actuator_dyntype[i] != 0 or model.actuator_gaintype[i] != 0:
+            return False
+        if model.actuator_biastype[i] != 1 or model.actuator_biasprm[i, 0] != 0.0:
+            return False
+        if model.actuator_biasprm[i, 2] != 0.0 or not model.actuator_forcelimited[i]:
+            return False
+        if model.actuator_ctrllimited[i] or np.any(model.actuator_gear[i] != [1, 0, 0, 0, 0, 0]):
+            return False
+    for name in ("tendon_frictionloss", "tendon_stiffness", "tendon_damping",
+                 "tendon_armature"):
+        if np.any(np.asarray(getattr(model, name)) != 0.0):
+            return False
+    return not np.any(model.tendon_limited)

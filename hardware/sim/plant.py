@@ -22,6 +22,12 @@ time.
 
 Cost: the write/read hot path allocates only the returned command, the frame
 and its encoder array; MuJoCo's arrays are read through views bound once.
+MuJoCo's spatial tendons cost about half of a step (``mj_tendon`` builds each
+segment's Jacobian over every dof of the chain); where it is exact (no cable
+damping, no MuJoCo tendon frictionloss) the plant steps the model without
+them and applies the same tendon forces, compiled
+(:class:`~hardware.sim.motors.TendonForces`), between ``mj_step1`` and
+``mj_step2``: the same trajectory to rounding, about 2x faster.
 """
 
 from __future__ import annotations
@@ -41,7 +47,7 @@ from hardware.sim.config import SimConfig, load_sim_config
 from hardware.sim.imu_model import ImuModel
 from hardware.sim.mocap import MotionCapture
 from hardware.sim.model import _TINY_MASS, PlantModel, build_robot
-from hardware.sim.motors import TendonDrive
+from hardware.sim.motors import TendonDrive, TendonForces, supported
 
 Array = NDArray[np.float64]
 
@@ -74,6 +80,11 @@ class SimRobot(Robot):
         sim_config: Plant configuration (default: ``config/sim.toml``).
         seed: Seed of every random quantity (IMU parts and noise, motion
             capture noise) [-].
+        native_tendons: True steps MuJoCo's own spatial tendons and
+            actuators; False (or None, the default, where it is exact and a
+            C compiler is there) steps the model without them and applies
+            the same tendon forces from :class:`~hardware.sim.motors.TendonForces`
+            between ``mj_step1`` and ``mj_step2``, about 2x faster.
 
     Raises:
         ConfigError: If the model or the configuration is invalid.
@@ -82,12 +93,24 @@ class SimRobot(Robot):
     lockstep = True
 
     def __init__(self, desc: RobotDescription, sim_config: SimConfig | None = None,
-                 seed: int = 0) -> None:
+                 seed: int = 0, native_tendons: bool | None = None) -> None:
         super().__init__(desc)
         self.cfg = sim_config if sim_config is not None else load_sim_config()
         self.seed = seed
         self.plant: PlantModel = build_robot(desc, self.cfg)
-        self.model = self.plant.model
+        full = self.plant.model
+        bare = self.plant.bare_model
+        self.tendons: TendonForces | None = None
+        if native_tendons is not True and bare is not None and supported(full):
+            bd = mujoco.MjData(bare)
+            ctrl = np.zeros(full.nu)
+            tf = TendonForces(full, self.plant.tendon_paths, bd.site_xpos, bd.xmat,
+                              bd.xanchor, ctrl, bd.qfrc_applied,
+                              native=native_tendons is None)
+            if tf.compiled or native_tendons is False:
+                self.tendons = tf
+        #: The stepped MuJoCo model: the robot's, or the same without its tendons.
+        self.model: mujoco.MjModel = full if self.tendons is None or bare is None else bare
         integ = self.cfg.integration
         self._dt = integ.timestep
         self._substeps = integ.substeps
@@ -98,13 +121,19 @@ class SimRobot(Robot):
                               f"a rate whose period is a whole number of timesteps "
                               f"(integration.timestep = {self._dt:g} s)")
         self._imu_every = int(round(every))
-        self.data = d = mujoco.MjData(self.model)
+        if self.tendons is None:
+            self.data = d = mujoco.MjData(self.model)
+            length, ctrl, self._force = d.ten_length, d.ctrl, d.actuator_force
+        else:
+            self.data = d = bd
+            length, ctrl, self._force = self.tendons.length, ctrl, self.tendons.force
         tc, ms = self.cfg.tendons, self.cfg.motors
-        #: Motors, backlash, encoders and tendon friction (bound to data.ten_length/ctrl).
+        #: Motors, backlash, encoders and tendon friction (bound to the tendon
+        #: lengths and actuator controls: MuJoCo's, or those of self.tendons).
         self.motors = TendonDrive(desc.motors, ms.servo_bandwidth, self._dt,
                                   self.plant.winding, self.plant.rest_ctrl,
                                   self.plant.tendon_stiffness, self.plant.stick_stiffness,
-                                  tc.frictionloss, d.ten_length, d.ctrl, d.qvel,
+                                  tc.frictionloss, length, ctrl, d.qvel,
                                   ms.backlash, ms.quantize_encoder)
         # preallocated views into MuJoCo's arrays (valid for the life of self.data)
         self._qvel = d.qvel
@@ -139,11 +168,13 @@ class SimRobot(Robot):
         self._truth_buf: list[GroundTruth] = []
         self.set_payload(self._payload)
         mujoco.mj_forward(m, d)
+        if self.tendons is not None:
+            self.tendons.evaluate()  # the lengths at rest, for the drive's reset
         self.motors.reset()
         n_settle = int(round(self.cfg.integration.settle_time / self._dt))
         for _ in range(n_settle):
             self.motors.step()
-            mujoco.mj_step(m, d)
+            self._physics_step(m, d)
         self._check(0.0)
         d.time = 0.0
         self._steps = 0
@@ -189,6 +220,8 @@ class SimRobot(Robot):
         imu, mocap = self.imu, self.mocap
         step_drive = self.motors.step
         qvel_sq = self.motors.qvel_sq
+        tf = self.tendons
+        tendon_forces = tf.evaluate if tf is not None else None
         for _ in range(self._substeps):
             step_drive()
             t = d.time
@@ -199,7 +232,12 @@ class SimRobot(Robot):
                 self._check(t)
             if self._pushes:
                 self._apply_pushes(t)
-            mujoco.mj_step(m, d)
+            if tendon_forces is None:
+                mujoco.mj_step(m, d)
+            else:  # as mj_step, the tendon forces computed at the new positions
+                mujoco.mj_step1(m, d)
+                tendon_forces()
+                mujoco.mj_step2(m, d)
             self._steps += 1
             if self._steps % self._imu_every == 0:
                 try:
@@ -230,7 +268,7 @@ class SimRobot(Robot):
 
     def tendon_tensions(self) -> Array:
         """Tension of every tendon (0 when slack) [N]."""
-        return -np.asarray(self.data.actuator_force, dtype=float)
+        return -np.asarray(self._force, dtype=float)
 
     def set_payload(self, kg: float) -> None:
         """Change the tip payload (at run time).
@@ -298,6 +336,14 @@ class SimRobot(Robot):
         return GroundTruth(float(self.data.time), tip, disks)
 
     # ----------------------------------------------------------------- internals
+    def _physics_step(self, m: mujoco.MjModel, d: mujoco.MjData) -> None:
+        if self.tendons is None:
+            mujoco.mj_step(m, d)
+        else:
+            mujoco.mj_step1(m, d)
+            self.tendons.evaluate()
+            mujoco.mj_step2(m, d)
+
     def _require(self, io: bool = True) -> None:
         if self._diverged is not None:
             raise SimulationError(

@@ -11,6 +11,7 @@ from hardware.description import RobotDescription, description_from_dict
 from hardware.errors import ConfigError
 from hardware.sim.config import SimConfig, load_sim_config, sim_config_from_dict
 from hardware.sim.model import build_robot, robot_mjcf, winding_matrix
+from hardware.sim.motors import TendonForces, supported
 
 # A fixed robot for the plant tests (not config/robot.toml, which gets calibrated).
 ROBOT: dict[str, Any] = {
@@ -217,3 +218,47 @@ def test_shipped_sim_config_loads_and_is_strict():
         sim_config_from_dict({"mocap": {"rate_hz": 0.0}}, "sim.toml")
     with pytest.raises(ConfigError, match="imu_mounting.imu2"):
         sim_config_from_dict({"imu_mounting": {"imu2": [1.0, 0.0, 0.0]}}, "sim.toml")
+
+
+@pytest.mark.parametrize("n, tendons", [(3, 4), (2, 3)])
+def test_tendon_kernel_reproduces_mujocos_tendons(n, tendons):
+    # the same lengths, forces (slack and saturated ones included) and
+    # generalised forces as MuJoCo's spatial tendons, at random bent poses
+    pm = build_robot(robot(n, tendons), SimConfig())
+    m, bare = pm.model, pm.bare_model
+    assert bare is not None and supported(m) and bare.ntendon == bare.nu == 0
+    assert np.array_equal(bare.dof_damping, m.dof_damping)
+    d, db = mujoco.MjData(m), mujoco.MjData(bare)
+    ctrl = np.zeros(m.nu)
+    tf = TendonForces(m, pm.tendon_paths, db.site_xpos, db.xmat, db.xanchor, ctrl,
+                      db.qfrc_applied, native=False)  # the VM: no compiler needed here
+    rng = np.random.default_rng(3)
+    slack = saturated = 0
+    for _ in range(5):
+        for j in range(m.njnt):
+            w = rng.normal(size=3) * 0.15
+            q = np.zeros(4)
+            mujoco.mju_axisAngle2Quat(q, w / np.linalg.norm(w), float(np.linalg.norm(w)))
+            d.qpos[4 * j : 4 * j + 4] = q
+        d.ctrl[:] = pm.rest_ctrl + rng.normal(size=m.nu) * 2e-3
+        mujoco.mj_forward(m, d)
+        db.qpos[:] = d.qpos
+        ctrl[:] = d.ctrl
+        mujoco.mj_forward(bare, db)
+        tf.evaluate()
+        assert np.allclose(tf.length, d.ten_length, rtol=0.0, atol=1e-14)
+        assert np.allclose(tf.force, d.actuator_force, rtol=0.0, atol=1e-9)
+        assert np.allclose(db.qfrc_applied, d.qfrc_actuator, rtol=0.0, atol=1e-11)
+        slack += int(np.sum(d.actuator_force == 0.0))
+        saturated += int(np.sum(d.actuator_force == m.actuator_forcerange[:, 0]))
+    assert slack > 0 and saturated > 0
+
+
+def test_tendon_kernel_only_where_exact():
+    desc = robot(3, 4)
+    assert not supported(build_robot(desc, sim_config_from_dict(
+        {"tendons": {"friction_model": "frictionloss"}})).model)
+    assert not supported(build_robot(desc, sim_config_from_dict(
+        {"tendons": {"damping": 5.0}})).model)
+    assert supported(build_robot(desc, sim_config_from_dict(
+        {"tendons": {"friction_model": "frictionloss", "frictionloss": 0.0}})).model)

@@ -150,7 +150,7 @@ def test_diverging_simulation_stops_with_a_clear_error_and_keeps_the_data(desc):
     r.connect()
     hold(r, np.zeros(desc.n_motors), 0.01)
     # NaN forces: the accelerations (and the accelerometers) go NaN within the step
-    r.data.qfrc_applied[3] = np.nan
+    r.data.xfrc_applied[r.plant.disk_bodies[3], 0] = np.nan
     with pytest.raises(SimulationError, match=r"plant diverged at t = 0\.0100 s"):
         r.write(MotorCommand(r.time, np.zeros(desc.n_motors)))
     with pytest.raises(SimulationError, match="diverged"):
@@ -308,3 +308,28 @@ def test_imu_rate_must_fit_the_timestep(desc):
     cfg = _cfg(imu={"rate_hz": 300.0})
     with pytest.raises(ConfigError, match="imu.rate_hz"):
         SimRobot(desc, cfg)
+
+
+def test_tendon_kernel_steps_as_mujocos_tendons(desc, kin):
+    # the plant stepped without MuJoCo's tendons (their forces applied between
+    # mj_step1 and mj_step2) moves as the plant with them, to rounding
+    runs = []
+    for native in (True, False):
+        r = SimRobot(desc, _cfg(), seed=16, native_tendons=native)
+        assert (r.tendons is None) == native
+        with r:
+            frames = []
+            for k in range(400):
+                q = np.array([0.9, 0.2, -0.5, 0.6, 0.7, -0.4]) * min(1.0, k / 200)
+                r.write(MotorCommand(r.time, kin.motor_matrix @ q))
+                frames.append(r.read())
+            runs.append((np.array(r.truth().tip.position), r.tendon_tensions(),
+                         np.array([s.gyro + s.acc for f in frames for s in f.imu]),
+                         np.array([f.motor_angles for f in frames])))
+    (tip0, ten0, imu0, enc0), (tip1, ten1, imu1, enc1) = runs
+    assert np.linalg.norm(tip0 - tip1) < 1e-12
+    assert np.allclose(ten0, ten1, rtol=0.0, atol=1e-8)
+    assert np.array_equal(enc0, enc1)
+    # IMU readings are quantized: equal but for (rare) rounding at an LSB edge
+    assert np.mean(imu0 != imu1) < 1e-3
+    assert np.max(np.abs(imu0 - imu1)) < 2e-2
