@@ -324,10 +324,12 @@ class PaperEkf(_StreamingFilter):
         H = dh/dq (the paper's Eq. 8, consistent with h),
         K = P- H^T (H P- H^T + V)^-1,  q = q- + K (a - h(q-)),  P = (I - K H) P-,
 
-    with P0 = 1e-3 I4, U = 1e-2 I4, V = 1e4 I3 and g = 9.81 m/s^2; the
-    quaternion is renormalised after each step. The only addition is input
-    hygiene: NaN/inf samples are rejected and counted (and, if limits are
-    given, clipped ones).
+    with P0 = 1e-3 I4, U = 1e-2 I4, V = 1e4 I3 and g = 9.81 m/s^2. Our
+    additions: the quaternion is renormalised after each step (the paper
+    leaves it unnormalised), and P is mapped through that normalisation's
+    Jacobian J = (I - q q^T)/|q| (P <- J P J^T) so it stays the covariance of
+    the state actually kept; and input hygiene: NaN/inf samples are rejected
+    and counted (and, if limits are given, clipped ones).
 
     Args:
         q0: Explicit initial quaternion; default: static initialisation.
@@ -393,8 +395,15 @@ class PaperEkf(_StreamingFilter):
         s = hj @ pp @ hj.T + self.V * ca.SX.eye(3)
         k = pp @ hj.T @ ca.inv(s)
         qn = qp + k @ (acc - h)
-        qn = qn / ca.sqrt(ca.sumsqr(qn))
-        pn = (ca.SX.eye(4) - k @ hj) @ pp
+        norm = ca.sqrt(ca.sumsqr(qn))
+        qn = qn / norm
+        # The renormalisation q -> q/|q| is a step of the state, so P goes through
+        # its Jacobian J = (I - q q^T)/|q| too. Without this P keeps a radial part
+        # the state no longer has; with Algorithm 1's U (unbounded growth about the
+        # unobserved yaw) it couples yaw to the accelerometer-magnitude residual
+        # (|a| != g): 37 deg of heading error in 20 s at |a| = 1.02 g, no gyro error.
+        jn = (ca.SX.eye(4) - qn @ qn.T) / norm
+        pn = jn @ ((ca.SX.eye(4) - k @ hj) @ pp) @ jn.T
         xn = ca.vertcat(qn, ca.reshape(pn, 16, 1))
         return xn, qn
 

@@ -94,7 +94,11 @@ def noisy() -> Motion:
 
 def algorithm1_reference(q: np.ndarray, p: np.ndarray, gyr: np.ndarray, acc: np.ndarray,
                          dt: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """Algorithm 1 written out in numpy, independently of the compiled step."""
+    """Algorithm 1 written out in numpy, independently of the compiled step.
+
+    Plus our renormalisation, with P mapped through its Jacobian
+    J = (I - q q^T) / |q| (q the renormalised quaternion).
+    """
     wx, wy, wz = gyr
     omega = np.array([[0, -wx, -wy, -wz], [wx, 0, wz, -wy], [wy, -wz, 0, wx], [wz, wy, -wx, 0]])
     a = np.eye(4) + 0.5 * dt * omega
@@ -107,7 +111,10 @@ def algorithm1_reference(q: np.ndarray, p: np.ndarray, gyr: np.ndarray, acc: np.
     hj = 2 * g * np.array([[-qy, qz, -qw, qx], [qx, qw, qz, qy], [qw, -qx, -qy, qz]])
     k = pp @ hj.T @ np.linalg.inv(hj @ pp @ hj.T + 1e4 * np.eye(3))
     qn = qp + k @ (acc - h)
-    return qn / np.linalg.norm(qn), (np.eye(4) - k @ hj) @ pp
+    norm = np.linalg.norm(qn)
+    qn = qn / norm
+    jn = (np.eye(4) - np.outer(qn, qn)) / norm
+    return qn, jn @ (np.eye(4) - k @ hj) @ pp @ jn.T
 
 
 def test_paper_measurement_model_h_and_H_consistent() -> None:
@@ -151,6 +158,40 @@ def test_paper_tracks_slow_rotation_without_bias() -> None:
     m = synthetic(30.0, gyr_noise=0.002, acc_noise=0.02, rate_scale=0.5, seed=2)
     q = PaperEkf().update_batch(m.gyr, m.acc, DT)
     assert incl_rmse_deg(q, m.q_true, m.moving) < 0.1
+
+
+def heading_error_deg(q_est: np.ndarray, q_true: np.ndarray) -> np.ndarray:
+    """Rotation about the world vertical between two orientation series [deg]."""
+    e = quat.multiply(q_est, quat.conjugate(q_true))  # world-frame error
+    return np.degrees(np.abs(2.0 * np.arctan2(e[:, 3], e[:, 0])))
+
+
+@pytest.mark.parametrize("acc_scale", [1.02, 1.03])
+def test_paper_accelerometer_magnitude_error_does_not_turn_heading(acc_scale: float) -> None:
+    """An |a| != g residual must not rotate the heading (regression, issue 4).
+
+    The accelerometer carries no heading information, and the gyro here is
+    exact. With the renormalisation but P left as (I - K H) P-, P kept a
+    radial part the state no longer had; with U's unbounded growth about the
+    vertical it coupled the persistent magnitude residual into yaw: 37 deg of
+    heading error after 20 s at a 2 % magnitude error (the sim's IMU 0 on the
+    figure-eight reads 9.89 m/s^2 at rest).
+    """
+    m = synthetic(20.0, rate_scale=0.5, seed=2)
+    q = PaperEkf(q0=m.q_true[0]).update_batch(m.gyr, acc_scale * m.acc, DT)
+    assert heading_error_deg(q, m.q_true).max() < 0.5
+    assert incl_rmse_deg(q, m.q_true, m.moving) < 0.5
+
+
+def test_paper_covariance_stays_in_the_tangent_space() -> None:
+    """After each step P has no component along q (the renormalised direction)."""
+    m = synthetic(3.0, gyr_noise=0.01, acc_noise=0.1, seed=4)
+    ekf = PaperEkf(q0=m.q_true[0])
+    for k in range(len(m.gyr)):
+        ekf.update(m.gyr[k], 1.02 * m.acc[k], DT)
+    p, q = ekf.covariance, ekf.quat
+    assert np.linalg.norm(p @ q) < 1e-9 * np.linalg.norm(p)
+    np.testing.assert_allclose(p, p.T, atol=1e-9 * np.abs(p).max())
 
 
 def test_paper_static_initialisation() -> None:
