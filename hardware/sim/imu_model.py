@@ -75,6 +75,7 @@ import math
 from dataclasses import dataclass, fields
 from typing import Any
 
+import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 from scipy.signal import lfilter
@@ -323,11 +324,36 @@ def analytic_allan_variance(p: ImuErrorParams, sensor: str, taus: NDArray[Any]) 
     return np.asarray(n * n / t + a * a * _gm_avar(t, _corr_times(p)) + k * k * t / 3.0)
 
 
+def _sample_function(n: int, cmin: Array, cmax: Array, lsb: Array) -> ca.Function:
+    """One reading of ``n`` IMUs: (T, gyro, acc, err) -> (readings, sum of the inputs).
+
+    ``T`` (n, 6, 6) maps true values to counts (only its gyro and accel 3x3
+    blocks are read), ``err`` (n, 6) is bias + white noise in counts; each
+    reading is ``lsb * rint(clip(T true + err, cmin, cmax))``. ``rint`` is
+    ``x - remainder(x, 1)`` (round half to even, exact). C's fmin/fmax drop
+    NaN, so the NaN check is on the second output, which propagates it.
+    """
+    tm = ca.SX.sym("t_counts", 36 * n)
+    g = ca.SX.sym("gyro", 3 * n)
+    a = ca.SX.sym("acc", 3 * n)
+    e = ca.SX.sym("err", 6 * n)
+    out = []
+    for i in range(n):
+        x = [g[3 * i + j] for j in range(3)] + [a[3 * i + j] for j in range(3)]
+        for r in range(6):
+            b = 3 * (r // 3)  # the block of row r
+            row = 36 * i + 6 * r
+            y = tm[row + b] * x[b] + tm[row + b + 1] * x[b + 1] + tm[row + b + 2] * x[b + 2]
+            y = ca.fmax(ca.fmin(y + e[6 * i + r], float(cmax[r])), float(cmin[r]))
+            out.append((y - ca.remainder(y, 1.0)) * float(lsb[r]))
+    return ca.Function("imu_sample", [tm, g, a, e], [ca.vertcat(*out), ca.sum1(g) + ca.sum1(a)])
+
+
 class ImuModel:
     """Stateful error model of ``n_imus`` identical-type IMUs.
 
     Random numbers are drawn ``block_ticks`` at a time into preallocated
-    arrays, so :meth:`sample` costs a few numpy calls on (n, 6) arrays.
+    arrays, and one reading is a CasADi function evaluated on bound buffers.
 
     Args:
         params: Error parameters.
@@ -396,15 +422,43 @@ class ImuModel:
         self._err = np.empty((nb, n, 6))  # bias + white noise [counts]
         self._jit = np.empty((nb, n))  # timestamp error [s]
         self._k = 0  # next row of the block
-        self._jit_rows: list[list[float]] = []
-        self._true = np.empty((n, 6))
-        self._out = np.empty((n, 6, 1))
-        self._out2 = self._out[:, :, 0]
-        # Constants pre-broadcast to (n, 6): same-shape ufuncs are 3x cheaper.
-        self._cmax_b = np.ascontiguousarray(np.broadcast_to(self._cmax, (n, 6)))
-        self._cmin_b = np.ascontiguousarray(np.broadcast_to(self._cmin, (n, 6)))
-        self._lsb_b = np.ascontiguousarray(np.broadcast_to(self._lsb, (n, 6)))
+        self._jit_flat: list[float] = []
+        # one reading as a CasADi function on bound buffers (~2 us against ~10 us
+        # of numpy calls); the true values come from _g_in/_a_in or bind()
+        self._fun = _sample_function(n, self._cmin, self._cmax, self._lsb)
+        self._sbuf, self._seval = self._fun.buffer()
+        self._g_in = np.zeros(3 * n)
+        self._a_in = np.zeros(3 * n)
+        self._reading = np.zeros(6 * n)
+        self._insum = np.zeros(1)
+        self._bound: tuple[Any, Any] | None = None
+        self._err_view = memoryview(b"")
+        self._set_arg = self._sbuf.set_arg
+        self._set_arg(0, memoryview(self._t_counts.reshape(-1)))  # type: ignore[call-arg,arg-type]
+        self._set_arg(1, memoryview(self._g_in))  # type: ignore[call-arg,arg-type]
+        self._set_arg(2, memoryview(self._a_in))  # type: ignore[call-arg,arg-type]
+        self._sbuf.set_res(0, memoryview(self._reading))  # type: ignore[call-arg,arg-type]
+        self._sbuf.set_res(1, memoryview(self._insum))  # type: ignore[call-arg,arg-type]
         self._refill()
+
+    def bind(self, gyro_true: Array, acc_true: Array) -> None:
+        """Read the true values of :meth:`sample_bound` from these arrays.
+
+        Args:
+            gyro_true: (n, 3) C-contiguous float64, e.g. a view of MuJoCo's
+                ``sensordata``; read at every :meth:`sample_bound` [rad/s].
+            acc_true: (n, 3) C-contiguous float64 [m/s^2].
+
+        Raises:
+            ValueError: On another shape, type or layout.
+        """
+        n = self.n_imus
+        for a in (gyro_true, acc_true):
+            if a.shape != (n, 3) or a.dtype != np.float64 or not a.flags.c_contiguous:
+                raise ValueError(f"bind wants C-contiguous float64 ({n}, 3) arrays")
+        self._set_arg(1, memoryview(gyro_true.reshape(-1)))  # type: ignore[call-arg,arg-type]
+        self._set_arg(2, memoryview(acc_true.reshape(-1)))  # type: ignore[call-arg,arg-type]
+        self._bound = (gyro_true, acc_true)
 
     @property
     def true_gyro_bias(self) -> Array:
@@ -449,7 +503,8 @@ class ImuModel:
         self._err /= self._lsb
         rng.standard_normal((nb, n), out=self._jit)
         self._jit *= self.params.timestamp_jitter
-        self._jit_rows = self._jit.tolist()
+        self._jit_flat = self._jit.reshape(-1).tolist()
+        self._err_view = memoryview(self._err.reshape(-1))  # type: ignore[arg-type]
         self._k = 0
 
     def sample(self, t: float, gyro_true: NDArray[Any], acc_true: NDArray[Any]
@@ -471,31 +526,46 @@ class ImuModel:
             g = np.asarray(gyro_true, dtype=np.float64).tolist()
             a = np.asarray(acc_true, dtype=np.float64).tolist()
             return tuple(ImuSample(i, t, tuple(g[i]), tuple(a[i])) for i in range(self.n_imus))
+        if self._bound is not None:  # back to the own input buffers
+            self._set_arg(1, memoryview(self._g_in))  # type: ignore[call-arg,arg-type]
+            self._set_arg(2, memoryview(self._a_in))  # type: ignore[call-arg,arg-type]
+            self._bound = None
+        self._g_in.reshape(-1, 3)[:] = gyro_true
+        self._a_in.reshape(-1, 3)[:] = acc_true
+        return self._read(t)
+
+    def sample_bound(self, t: float) -> tuple[ImuSample, ...]:
+        """:meth:`sample` of the arrays given to :meth:`bind` (no copy).
+
+        Raises:
+            SimulationError: If a true value is NaN, or nothing was bound.
+        """
+        if self._bound is None or not self.enabled:
+            if self._bound is None:
+                raise SimulationError("ImuModel.sample_bound before bind()")
+            return self.sample(t, *self._bound)
+        return self._read(t)
+
+    def _read(self, t: float) -> tuple[ImuSample, ...]:
         if self._k == self._block:
             self._refill()
         k = self._k
-        tr = self._true
-        tr[:, :3] = gyro_true
-        tr[:, 3:] = acc_true
-        out = self._out2
-        np.matmul(self._t_counts, tr[:, :, None], out=self._out)
-        np.add(out, self._err[k], out=out)
-        np.minimum(out, self._cmax_b, out=out)  # saturation; NaN passes through
-        np.maximum(out, self._cmin_b, out=out)
-        np.rint(out, out=out)
-        np.multiply(out, self._lsb_b, out=out)
-        rows = out.tolist()
-        jit = self._jit_rows[k]
+        n = self.n_imus
+        self._set_arg(3, self._err_view[6 * n * k : 6 * n * (k + 1)])  # type: ignore[call-arg,arg-type]
+        self._seval()
+        s = self._insum[0]
+        if s != s:  # NaN survives the sum (inf cannot be read: it is clipped)
+            raise SimulationError(f"IMU model got a NaN true value at t = {t:g} s")
+        r = self._reading.tolist()
+        jit = self._jit_flat
         self._k = k + 1
         self._tick += 1
-        s = sum(map(sum, rows))  # NaN survives the sum; inf cannot (clipped)
-        if s != s:
-            raise SimulationError(f"IMU model got a NaN true value at t = {t:g} s")
         # tuple.__new__ skips NamedTuple's Python-level __new__ (hot path).
         new = tuple.__new__
         return tuple([
-            new(ImuSample, (i, t + jit[i], (r[0], r[1], r[2]), (r[3], r[4], r[5])))
-            for i, r in enumerate(rows)
+            new(ImuSample, (i, t + jit[n * k + i], (r[6 * i], r[6 * i + 1], r[6 * i + 2]),
+                            (r[6 * i + 3], r[6 * i + 4], r[6 * i + 5])))
+            for i in range(n)
         ])
 
     def simulate(self, t0: float, gyro_true: NDArray[Any], acc_true: NDArray[Any]

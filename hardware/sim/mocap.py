@@ -15,8 +15,11 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
+import casadi as ca
 import numpy as np
+from numpy.typing import NDArray
 
 from hardware.errors import ConfigError
 from hardware.messages import GroundTruth, Pose
@@ -60,6 +63,37 @@ def mocap_params_from_table(t: Table) -> MocapParams:
     return p
 
 
+def _capture_function(nbody: int, bodies: Sequence[int], tool_offset: float) -> ca.Function:
+    """(xpos, xquat, xmat, noise) -> the noisy (tip, *bodies) poses, (n, 7) row-major.
+
+    The body arrays are MuJoCo's (nbody, 3), (nbody, 4) and (nbody, 9); the
+    tip sits ``tool_offset`` along the last body's z axis, with its
+    orientation. Same expressions, in the same order, as :meth:`MotionCapture.capture`.
+    """
+    xp = ca.SX.sym("xpos", 3 * nbody)
+    xq = ca.SX.sym("xquat", 4 * nbody)
+    xm = ca.SX.sym("xmat", 9 * nbody)
+    n = len(bodies) + 1
+    z = ca.SX.sym("noise", 7 * n)
+    last = bodies[-1]
+    poses = []
+    for body in bodies:
+        poses.append(([xp[3 * body + i] for i in range(3)],
+                      [xq[4 * body + i] for i in range(4)]))
+    pos, quat = poses[-1]
+    if tool_offset != 0.0:
+        mz = [xm[9 * last + 2], xm[9 * last + 5], xm[9 * last + 8]]
+        pos = [pos[i] + mz[i] * tool_offset for i in range(3)]
+    poses.insert(0, (pos, quat))
+    out = []
+    for k, ((x, y, zz), (a, b, c, d)) in enumerate(poses):
+        u, v, w, e, f, g, h = (z[7 * k + i] for i in range(7))
+        out += [x + u, y + v, zz + w,
+                a * e - b * f - c * g - d * h, a * f + b * e + c * h - d * g,
+                a * g - b * h + c * e + d * f, a * h + b * g - c * f + d * e]
+    return ca.Function("mocap_capture", [xp, xq, xm, z], [ca.vertcat(*out)])
+
+
 class MotionCapture:
     """Noisy tip and disk poses at a fixed rate.
 
@@ -80,6 +114,58 @@ class MotionCapture:
         self._n = 0  # poses per capture the noise was drawn for
         self._row = 0
         self.captures = 0
+        self._view = memoryview(b"")
+        self._bound: tuple[Any, Any, NDArray[np.float64]] | None = None
+
+    def bind(self, xpos: NDArray[np.float64], xquat: NDArray[np.float64],
+             xmat: NDArray[np.float64], bodies: Sequence[int], tool_offset: float) -> None:
+        """Capture with :meth:`capture_bound` straight from body pose arrays.
+
+        Args:
+            xpos: Body positions (nbody, 3), e.g. MuJoCo's ``data.xpos`` [m].
+            xquat: Body orientations (nbody, 4), unit (w, x, y, z) [-].
+            xmat: Body rotation matrices (nbody, 9) [-].
+            bodies: Rows of the captured disks, base to tip.
+            tool_offset: Tip point beyond the last disk along its z axis [m].
+
+        Raises:
+            ValueError: If the arrays are not C-contiguous float64 of those shapes.
+        """
+        nb = xpos.shape[0]
+        for a, w in ((xpos, 3), (xquat, 4), (xmat, 9)):
+            if a.shape != (nb, w) or a.dtype != np.float64 or not a.flags.c_contiguous:
+                raise ValueError("bind wants C-contiguous float64 (nbody, 3/4/9) arrays")
+        fun = _capture_function(nb, list(bodies), tool_offset)
+        buf, ev = fun.buffer()
+        out = np.zeros(7 * (len(bodies) + 1))
+        for i, a in enumerate((xpos, xquat, xmat)):
+            buf.set_arg(i, memoryview(a.reshape(-1)))  # type: ignore[call-arg,arg-type]
+        buf.set_res(0, memoryview(out))  # type: ignore[call-arg,arg-type]
+        self._bound = (buf, ev, out)
+
+    def capture_bound(self, t: float) -> GroundTruth:
+        """:meth:`capture` of the current poses in the arrays given to :meth:`bind`.
+
+        The same noise stream and the same result as ``capture`` of those poses.
+
+        Raises:
+            ValueError: If nothing was bound.
+        """
+        if self._bound is None:
+            raise ValueError("MotionCapture.capture_bound before bind()")
+        buf, ev, out = self._bound
+        n = out.size // 7
+        if self._n != n or self._row == self._block:
+            self._draw(n)
+        buf.set_arg(3, self._view[7 * n * self._row : 7 * n * (self._row + 1)])
+        self._row += 1
+        self.captures += 1
+        ev()
+        r = out.tolist()
+        new = tuple.__new__  # Pose is a NamedTuple: build it without its __new__ wrapper
+        poses = [new(Pose, ((r[i], r[i + 1], r[i + 2]), (r[i + 3], r[i + 4], r[i + 5], r[i + 6])))
+                 for i in range(0, 7 * n, 7)]
+        return GroundTruth(t, poses[0], tuple(poses[1:]))
 
     def due(self, t: float) -> bool:
         """Whether a capture is due at ``t``; True once per capture period.
@@ -136,5 +222,6 @@ class MotionCapture:
         noise[..., 3:4] = np.cos(ang)
         noise[..., 4:] = half * np.sinc(ang / math.pi)  # sin(ang) / ang, exact at 0
         self._noise = noise.tolist()
+        self._view = memoryview(noise.reshape(-1))  # type: ignore[arg-type]
         self._n = n
         self._row = 0

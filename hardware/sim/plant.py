@@ -162,6 +162,8 @@ class SimRobot(Robot):
         imu_seq, mocap_seq = np.random.SeedSequence(self.seed).spawn(2)
         self.imu = ImuModel(self.cfg.imu, self.desc.n_imus, np.random.default_rng(imu_seq))
         self.mocap = MotionCapture(self.cfg.mocap, np.random.default_rng(mocap_seq))
+        self.imu.bind(self._gyro, self._acc)
+        self.mocap.bind(d.xpos, d.xquat, d.xmat, self.plant.disk_bodies, self.plant.tool_offset)
         self._pushes.clear()
         self._diverged = None
         self._imu_buf: list[ImuSample] = []
@@ -241,12 +243,11 @@ class SimRobot(Robot):
             self._steps += 1
             if self._steps % self._imu_every == 0:
                 try:
-                    self._imu_buf.extend(imu.sample(t, self._gyro, self._acc))
+                    self._imu_buf.extend(imu.sample_bound(t))
                 except SimulationError:  # NaN accelerations of a diverging step
                     self._check(t, force=True)
             if mocap.due(t):
-                tip, disks = self._poses()
-                self._truth_buf.append(mocap.capture(t, tip, disks))
+                self._truth_buf.append(mocap.capture_bound(t))
         return applied
 
     # ----------------------------------------------------------------- extras

@@ -230,3 +230,32 @@ def test_bad_imu_keys_name_the_key(data: dict[str, object], key: str) -> None:
         imu_params_from_table(Table(data, "sim.toml", "imu"))
     assert e.value.key == key
     assert "sim.toml" in str(e.value) and key in str(e.value)
+
+
+def test_bound_sampling_reads_the_bound_arrays_and_matches_simulate() -> None:
+    # large, moving true values (some beyond full scale): the compiled reading
+    # (bound to the caller's arrays, as the plant binds MuJoCo's sensordata)
+    # is the same stream as the batch numpy one, saturation included
+    rng = np.random.default_rng(18)
+    g = rng.normal(size=(1200, 3, 3)) * 20.0
+    a = rng.normal(size=(1200, 3, 3)) * 80.0
+    m1 = ImuModel(DEFAULT, 3, np.random.default_rng(19))
+    m2 = ImuModel(DEFAULT, 3, np.random.default_rng(19))
+    gb, ab = np.zeros((3, 3)), np.zeros((3, 3))
+    m1.bind(gb, ab)
+    per_tick = []
+    for k in range(1200):
+        gb[:] = g[k]
+        ab[:] = a[k]
+        per_tick.append(m1.sample_bound(k * 1e-3))
+    _, yg, ya = m2.simulate(0.0, g, a)
+    assert np.array_equal(np.array([[s.gyro for s in tick] for tick in per_tick]), yg)
+    assert np.array_equal(np.array([[s.acc for s in tick] for tick in per_tick]), ya)
+    assert np.max(np.abs(yg)) == pytest.approx(DEFAULT.gyro_range, rel=1e-3)
+    gb[0, 1] = math.nan
+    with pytest.raises(SimulationError, match="NaN"):
+        m1.sample_bound(1.2)
+    with pytest.raises(ValueError, match="C-contiguous"):
+        m1.bind(np.zeros((3, 3)).T[:, :2], ab)
+    with pytest.raises(SimulationError, match="bind"):
+        ImuModel(DEFAULT, 3, np.random.default_rng(20)).sample_bound(0.0)

@@ -90,3 +90,31 @@ def test_table_defaults_and_bad_keys() -> None:
         with pytest.raises(ConfigError) as e:
             mocap_params_from_table(Table(data, "sim.toml", "mocap"))
         assert e.value.key == key
+
+
+def test_bound_capture_equals_capture_of_the_same_poses() -> None:
+    # bound to body arrays (as the plant binds MuJoCo's xpos/xquat/xmat): the
+    # tip is placed along the last body's z axis, and every pose gets exactly
+    # the noise capture() gives it
+    rng = np.random.default_rng(5)
+    nb, bodies, off = 6, [2, 3, 4, 5], 0.012
+    xquat = rng.normal(size=(nb, 4))
+    xquat /= np.linalg.norm(xquat, axis=1, keepdims=True)
+    xpos = rng.normal(size=(nb, 3))
+    xmat = np.zeros((nb, 9))
+    for i, (w, x, y, z) in enumerate(xquat):
+        xmat[i] = [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                   2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                   2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]
+    a = MotionCapture(MocapParams(), np.random.default_rng(6), block=7)
+    b = MotionCapture(MocapParams(), np.random.default_rng(6), block=7)
+    a.bind(xpos, xquat, xmat, bodies, off)
+    for k in range(20):  # crosses two noise blocks
+        xpos += 0.001 * k
+        disks = tuple(Pose(tuple(xpos[j]), tuple(xquat[j])) for j in bodies)
+        p, m = xpos[bodies[-1]], xmat[bodies[-1]]
+        tip = Pose((p[0] + m[2] * off, p[1] + m[5] * off, p[2] + m[8] * off), disks[-1].quat)
+        assert a.capture_bound(k / 240) == b.capture(k / 240, tip, disks)
+    assert a.captures == b.captures == 20
+    with pytest.raises(ValueError, match="bind"):
+        MotionCapture(MocapParams(), np.random.default_rng(7)).capture_bound(0.0)
