@@ -464,6 +464,35 @@ class MotorRateLimit(Limit):
         return LimitRows(m, -b, b)
 
 
+class TendonTensionLimit(Limit):
+    """Tendon tension: min_tension <= T0 + G (q_cmd + dq) <= max_tension.
+
+    The load-free tension model of elastic tendons
+    (:func:`estimation.kinematics.tension_map`): no command may ask a motor
+    for more than its stall tension, or let a tendon go slack (which breaks
+    the actuation map). Bounds come from ``desc.tendons``.
+
+    Args:
+        recovery: Rate at which a command outside the bounds is brought
+            back [N/s].
+    """
+
+    name = "tendon_tension"
+
+    def __init__(self, recovery: float = 50.0) -> None:
+        self.recovery = _positive(recovery, self.name, "recovery", "N/s")
+
+    def rows(self, ctx: QpContext) -> LimitRows:
+        """One row per tendon: the tension map G."""
+        kin = ctx.kin
+        tp = kin.desc.tendons
+        g = kin.tension_matrix
+        t = ca.DM(kin.tension_offset) + ca.DM(g) @ ctx.q_cmd
+        hi = min(tp.max_tension, 1e9)
+        lo, up = _recovering(tp.min_tension - t, hi - t, self.recovery * ctx.dt)
+        return LimitRows(g, lo, up)
+
+
 def default_tasks(attitude: bool = False) -> list[Task]:
     """Tip position (and optionally roll/pitch) tracking plus a posture term.
 

@@ -35,6 +35,7 @@ from controller.ik import (
     MotorStrokeLimit,
     PostureTask,
     Task,
+    TendonTensionLimit,
     TipAttitudeTask,
     TipPositionTask,
 )
@@ -127,6 +128,8 @@ def build_ik(kin: Kinematics, cfg: IkConfig, dt: float, reference_kind: str) -> 
         MotorStrokeLimit(),
         MotorRateLimit(),
     ]
+    if not kin.desc.tendons.rigid:
+        limits.append(TendonTensionLimit())
     return IkSolver(kin, tasks, limits, dt, jacobian_at=cfg.jacobian_at)
 
 

@@ -113,7 +113,13 @@ class Kinematics:
         f_jac_ends: q -> J_w of each end disk stacked (3n x 2n), spatial.
         f_rp: q -> (roll, pitch) of the tip [rad] and its 2x2n Jacobian.
         tendon_matrix: A, with Delta = A q the tendon length changes [m].
-        motor_matrix: M, with alpha = M q the motor angles [rad].
+        motor_matrix: M, with alpha = M q the motor angles [rad] that hold q
+            without external loads: the actuation map, which includes the
+            stretch of elastic tendons (:func:`actuation_matrix`).
+        geometric_motor_matrix: The purely geometric map (inextensible
+            tendons, :func:`motor_matrix`) [rad/rad].
+        tension_offset: T0, tendon tensions straight [N] (:func:`tension_map`).
+        tension_matrix: G, with T = T0 + G q the load-free tensions [N/rad].
     """
 
     def __init__(self, desc: RobotDescription) -> None:
@@ -169,7 +175,9 @@ class Kinematics:
         self.f_rp = ca.Function("rp", [q], [rp, ca.jacobian(rp, q)], ["q"], ["rp", "J"])
 
         self.tendon_matrix = tendon_matrix(desc)
-        self.motor_matrix = motor_matrix(desc)
+        self.geometric_motor_matrix = motor_matrix(desc)
+        self.motor_matrix = actuation_matrix(desc)
+        self.tension_offset, self.tension_matrix = tension_map(desc)
         self.fast_tip = FastFunction(self.f_tip)
         self.fast_jac_tip = FastFunction(self.f_jac_tip)
 
@@ -286,6 +294,102 @@ def motor_matrix(desc: RobotDescription) -> Array:
             rows.append(-a[base + k] / rho)
         base += sec.tendons
     return np.array(rows)
+
+
+def winding_matrix(desc: RobotDescription) -> Array:
+    """W, the rest-length change of each tendon per motor angle [m/rad].
+
+    A push-pull motor shortens tendon k by rho alpha and lengthens tendon
+    k + n/2 by as much; an independent motor shortens one tendon.
+
+    Args:
+        desc: The robot description.
+
+    Returns:
+        (n_tendons, n_motors) matrix.
+    """
+    rho = desc.motors.spool_radius
+    w = np.zeros((sum(s.tendons for s in desc.sections), desc.n_motors))
+    for motor, (wound, released) in enumerate(motor_tendons(desc)):
+        w[wound, motor] = -rho
+        if released is not None:
+            w[released, motor] = rho
+    return w
+
+
+def actuation_matrix(desc: RobotDescription) -> Array:
+    """The actuation map M_e, alpha = M_e q, for elastic tendons.
+
+    Without external loads each section is in equilibrium between its
+    backbone and the tendons that cross it (its own and every distal
+    section's): with tendon tensions T = T0 + K (A q - W alpha) (K = EA / l,
+    l the free length from spool to anchor, A the tendon map, W the winding
+    map), the moment of the tendons on section j balances its bending,
+    E_j u_j = -A_j^T T. Solving for alpha gives
+
+        M_e = M + (A^T K W)^+ E,
+
+    with M the geometric :func:`motor_matrix` (the part that follows the path
+    lengths) and ^+ the pseudo-inverse (the least-norm split over
+    independent motors; an exact inverse for push-pull pairs).
+    E_j = (EI - P_j g_j^2 / 12) / L_j is section j's bending stiffness,
+    lowered by the compression P_j = T0 (tendons crossing j) that the tendons
+    put on the chain of disks (the tendon chord across each joint spans a
+    third of the gap g_j, as the plant routes it); M_e is exact for the plant
+    while every tendon stays taut.
+
+    Args:
+        desc: The robot description (its ``tendons`` table).
+
+    Returns:
+        M_e with one row per motor and 2n columns [rad/rad].
+    """
+    tp = desc.tendons
+    if tp.rigid:
+        return motor_matrix(desc)
+    a = tendon_matrix(desc)
+    w = winding_matrix(desc)
+    secs = desc.sections
+    k = np.diag(tendon_stiffness(desc))
+    ei = desc.backbone.bending_stiffness
+    e = []
+    for j, sec in enumerate(secs):
+        crossing = sum(x.tendons for x in secs[j:])
+        gap = sec.length / (sec.mid_disks + 1)
+        e += [(ei - tp.pretension * crossing * gap**2 / 12.0) / sec.length] * 2
+    return motor_matrix(desc) + np.linalg.pinv(a.T @ k @ w) @ np.diag(e)
+
+
+def tendon_stiffness(desc: RobotDescription) -> Array:
+    """Axial stiffness EA / l of every tendon, l its free length spool to anchor [N/m]."""
+    tp = desc.tendons
+    free = [sum(x.length for x in desc.sections[: s + 1]) + tp.lead_length
+            for s, sec in enumerate(desc.sections) for _ in range(sec.tendons)]
+    return np.asarray(tp.axial_stiffness / np.asarray(free), dtype=float)
+
+
+def tension_map(desc: RobotDescription) -> tuple[Array, Array]:
+    """The load-free tendon tensions T = T0 + G q while alpha = M_e q.
+
+    T = T0 + K (A q - W alpha) with alpha from :func:`actuation_matrix`, so
+    G = K (A - W M_e): the tension each bend takes to hold, used by the IK to
+    keep every tendon taut and within its motor's torque. External loads
+    change the real tensions; this is the model without them.
+
+    Args:
+        desc: The robot description.
+
+    Returns:
+        (T0 per tendon [N], G (n_tendons x 2n) [N/rad]); G is zero for
+        inextensible tendons, whose tensions the kinematics cannot tell.
+    """
+    n_t = sum(s.tendons for s in desc.sections)
+    t0 = np.full(n_t, desc.tendons.pretension)
+    if desc.tendons.rigid:
+        return t0, np.zeros((n_t, desc.n_q))
+    k = np.diag(tendon_stiffness(desc))
+    g = k @ (tendon_matrix(desc) - winding_matrix(desc) @ actuation_matrix(desc))
+    return t0, np.asarray(g)
 
 
 def motor_tendons(desc: RobotDescription) -> list[tuple[int, int | None]]:

@@ -134,6 +134,41 @@ class Motors:
 
 
 @dataclass(frozen=True)
+class Tendons:
+    """The tendons' elasticity, as the controller models it (all tendons alike).
+
+    The controller's actuation map uses these to wind the extra length an
+    elastic tendon stretches under the tension that holds a bend (see
+    ``estimation.kinematics.actuation_matrix``). The simulated plant has its
+    own, true values in ``config/sim.toml``; the shipped defaults agree.
+
+    Attributes:
+        axial_stiffness: EA of one tendon [N]; ``inf`` models inextensible
+            tendons (the purely geometric map).
+        lead_length: Free tendon between the base plate and the spool [m].
+        pretension: Tension of every tendon in the straight pose [N].
+        min_tension: Least tension the controller keeps on every tendon
+            (taut, with a margin) [N].
+        max_tension: Most tension a motor holds (stall torque / spool radius) [N].
+    """
+
+    axial_stiffness: float
+    lead_length: float
+    pretension: float
+    min_tension: float = 0.0
+    max_tension: float = math.inf
+
+    @property
+    def rigid(self) -> bool:
+        """Whether the tendons are modelled inextensible."""
+        return math.isinf(self.axial_stiffness)
+
+
+#: Inextensible tendons: the geometric motor map.
+RIGID_TENDONS = Tendons(math.inf, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
 class RobotDescription:
     """The whole robot.
 
@@ -147,6 +182,7 @@ class RobotDescription:
         motors: Motor limits.
         sections: Sections from base to tip.
         source: File the description came from.
+        tendons: Tendon elasticity (default inextensible).
     """
 
     name: str
@@ -157,6 +193,7 @@ class RobotDescription:
     motors: Motors
     sections: tuple[Section, ...]
     source: str = "<memory>"
+    tendons: Tendons = RIGID_TENDONS
 
     @property
     def n_sections(self) -> int:
@@ -251,6 +288,22 @@ def description_from_dict(data: dict, source: str = "<memory>") -> RobotDescript
     )
     m.finish()
 
+    t = root.sub("tendons")
+    ea = t.number("axial_stiffness", 0.0, lo=0.0, hi=1e9)  # 0: not given, inextensible
+    ea = math.inf if ea == 0.0 else ea
+    pre = t.number("pretension", 0.0, lo=0.0, hi=1e4)
+    t_max = t.number("max_tension", 0.0, lo=0.0, hi=1e5)  # 0: not given, unbounded
+    tendon_props = Tendons(
+        axial_stiffness=ea,
+        lead_length=t.number("lead_length", 0.0, lo=0.0, hi=10.0),
+        pretension=pre,
+        min_tension=t.number("min_tension", 0.0, lo=0.0, hi=pre),
+        max_tension=math.inf if t_max == 0.0 else t_max,
+    )
+    if tendon_props.max_tension <= pre:
+        raise t.error("max_tension", t_max, f"more than the pretension ({pre} N)")
+    t.finish()
+
     secs = root.tables("sections")
     if not 1 <= len(secs) <= 5:
         raise root.error("sections", f"{len(secs)} sections", "1 to 5 [[sections]] tables")
@@ -282,4 +335,5 @@ def description_from_dict(data: dict, source: str = "<memory>") -> RobotDescript
         motors=motors,
         sections=tuple(sections),
         source=source,
+        tendons=tendon_props,
     )

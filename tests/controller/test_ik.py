@@ -24,6 +24,7 @@ from controller.ik import (
     MotorStrokeLimit,
     PostureTask,
     QpContext,
+    TendonTensionLimit,
     TipAttitudeTask,
     TipPositionTask,
     default_limits,
@@ -509,3 +510,38 @@ def test_compiled_backend_matches_the_vm(kin, tmp_path, monkeypatch):
         np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(fast.step(q, None, ref, q).dq, slow.step(q, None, ref, q).dq,
                                atol=1e-12)
+
+
+# --------------------------------------------------------------------------- tendon tension
+@pytest.fixture(scope="module")
+def elastic_kin() -> Kinematics:
+    import dataclasses
+
+    from hardware.description import Tendons
+
+    d = load_description()
+    d = dataclasses.replace(
+        d, tendons=Tendons(500.0, 0.05, 50.0, min_tension=35.0, max_tension=65.0),  # tight: binds
+        backbone=dataclasses.replace(d.backbone, shell_bending_stiffness=0.25))
+    return Kinematics(d)
+
+
+@pytest.mark.parametrize("target", [(0.40, 0.0, 0.05), (0.0, -0.3, 0.2), (0.25, 0.25, 0.1)])
+def test_tension_limit_keeps_every_tendon_taut_and_within_the_motor(elastic_kin, target):
+    """Far targets push the command against the load-free tension bounds, never past them."""
+    kin = elastic_kin
+    tp = kin.desc.tendons
+    limits = [BendConeLimit(), ConfigRateLimit(), MotorStrokeLimit(), MotorRateLimit(),
+              TendonTensionLimit()]
+    ik = IkSolver(kin, default_tasks(), limits, DT, codegen=False)
+    q_cmd = np.zeros(6)
+    t0, g = kin.tension_offset, kin.tension_matrix
+    lo, hi = np.inf, -np.inf
+    for _ in range(1500):
+        res = ik.step(q_cmd, None, IkReference(np.array(target), np.zeros(3)), q_cmd)
+        q_cmd = res.q_cmd
+        t = t0 + g @ q_cmd
+        lo, hi = min(lo, t.min()), max(hi, t.max())
+    assert lo >= tp.min_tension - 1e-6 and hi <= tp.max_tension + 1e-6
+    # it did press on a bound: the tension limit is what stopped the motion
+    assert min(lo - tp.min_tension, tp.max_tension - hi) < 1e-3
