@@ -41,6 +41,7 @@ numpy calls on tiny arrays costs some 20 us per physics step.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 import os
@@ -49,7 +50,7 @@ import subprocess
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -199,11 +200,14 @@ class TendonDrive:
 
 
 def _tendon_function(model: Any, paths: Sequence[Sequence[int]]) -> ca.Function:
-    """The map (site_xpos, xmat, xanchor, ctrl) -> (qfrc, length, force) of the tendons.
+    """The map (site_xpos, xmat, xanchor, ctrl, prm) -> (qfrc, length, force) of the tendons.
 
     ``model`` is the compiled robot model *with* its spatial tendons and
-    position actuators (one per tendon, in tendon order); ``paths`` the site
-    ids along each tendon.
+    position actuators (one per tendon, in tendon order), or its
+    :class:`_Topology`; ``paths`` the site ids along each tendon. ``prm``
+    holds per tendon the actuator gain, its length bias and the force range
+    (4 n_t values, see :func:`_tendon_prm`), an input so that the generated
+    code depends on the routing only.
     """
     nsite, nbody, njnt, nv = model.nsite, model.nbody, model.njnt, model.nv
     xs = ca.SX.sym("site_xpos", 3 * nsite)
@@ -211,6 +215,7 @@ def _tendon_function(model: Any, paths: Sequence[Sequence[int]]) -> ca.Function:
     xa = ca.SX.sym("xanchor", 3 * njnt)
     n_t = len(paths)
     ctrl = ca.SX.sym("ctrl", n_t)
+    prm = ca.SX.sym("prm", 4 * n_t)
     site_body = model.site_bodyid
     parent = model.body_parentid
     qfrc: list[Any] = [ca.SX(0.0)] * nv
@@ -249,16 +254,21 @@ def _tendon_function(model: Any, paths: Sequence[Sequence[int]]) -> ca.Function:
             adr = int(model.jnt_dofadr[j])
             for k in range(3):
                 moment.append((adr + k, r[k] * w[0] + r[3 + k] * w[1] + r[6 + k] * w[2]))
-        gain = float(model.actuator_gainprm[i, 0])
-        bias = float(model.actuator_biasprm[i, 1])
-        lo, hi = (float(x) for x in model.actuator_forcerange[i])
+        gain, bias, lo, hi = prm[i], prm[n_t + i], prm[2 * n_t + i], prm[3 * n_t + i]
         f = ca.fmin(ca.fmax(gain * ctrl[i] + bias * length, lo), hi)
         for adr, jac in moment:
             qfrc[adr] = qfrc[adr] + jac * f
         lengths.append(length)
         forces.append(f)
-    return ca.Function("tendon_forces", [xs, xm, xa, ctrl],
+    return ca.Function("tendon_forces", [xs, xm, xa, ctrl, prm],
                        [ca.vertcat(*qfrc), ca.vertcat(*lengths), ca.vertcat(*forces)])
+
+
+def _tendon_prm(model: Any) -> Array:
+    """Gain, length bias, lower and upper force bound of every tendon's actuator."""
+    nt = model.ntendon
+    return np.concatenate([model.actuator_gainprm[:nt, 0], model.actuator_biasprm[:nt, 1],
+                           model.actuator_forcerange[:nt, 0], model.actuator_forcerange[:nt, 1]])
 
 
 def compile_c(fun: ca.Function) -> ca.Function | None:
@@ -278,7 +288,7 @@ def compile_c(fun: ca.Function) -> ca.Function | None:
     gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
     gen.add(fun)
     src = gen.dump()
-    flags = ["-O2", "-shared", "-fPIC"]
+    flags = ["-O1", "-shared", "-fPIC"]  # -O2: as fast here, twice the build time
     digest = hashlib.sha256((src + " ".join([cc, *flags])).encode()).hexdigest()[:20]
     env = os.environ.get("TDCR_CACHE_DIR")
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
@@ -297,6 +307,39 @@ def compile_c(fun: ca.Function) -> ca.Function | None:
         return ca.external(name, str(lib))
     except (OSError, subprocess.SubprocessError, RuntimeError):
         return None
+
+
+class _Topology(NamedTuple):
+    """What the tendon function depends on: routing and the kinematic tree."""
+
+    paths: tuple[tuple[int, ...], ...]
+    site_bodyid: tuple[int, ...]
+    body_parentid: tuple[int, ...]
+    body_jntnum: tuple[int, ...]
+    body_jntadr: tuple[int, ...]
+    jnt_type: tuple[int, ...]
+    jnt_dofadr: tuple[int, ...]
+    nv: int
+
+    # the attribute names _tendon_function reads from a model
+    @property
+    def nsite(self) -> int:
+        return len(self.site_bodyid)
+
+    @property
+    def nbody(self) -> int:
+        return len(self.body_parentid)
+
+    @property
+    def njnt(self) -> int:
+        return len(self.jnt_type)
+
+
+@functools.lru_cache(maxsize=16)
+def _tendon_functions(key: _Topology, native: bool) -> tuple[ca.Function, ca.Function | None]:
+    """The tendon function and its compiled C (None if not wanted or not built), per process."""
+    fun = _tendon_function(key, key.paths)
+    return fun, (compile_c(fun) if native else None)
 
 
 class TendonForces:
@@ -334,14 +377,21 @@ class TendonForces:
         self.length = np.zeros(n_t)
         #: Actuator force of every tendon (<= 0, a pull) at the last evaluation [N].
         self.force = np.zeros(n_t)
-        fun = _tendon_function(model, paths)
-        c_fun = compile_c(fun) if native else None
+        key = _Topology(
+            tuple(tuple(int(x) for x in p) for p in paths),
+            tuple(int(x) for x in model.site_bodyid), tuple(int(x) for x in model.body_parentid),
+            tuple(int(x) for x in model.body_jntnum), tuple(int(x) for x in model.body_jntadr),
+            tuple(int(x) for x in model.jnt_type), tuple(int(x) for x in model.jnt_dofadr),
+            int(model.nv))
+        fun, c_fun = _tendon_functions(key, native)
         #: Whether the function runs as compiled C.
         self.compiled = c_fun is not None
         self._fun = c_fun if c_fun is not None else fun
+        #: Actuator parameters (gains, biases, force ranges), read at every evaluation.
+        self.prm = _tendon_prm(model)
         self._keep = (site_xpos, xmat, xanchor, ctrl, qfrc)
         self._buf, self.evaluate = self._fun.buffer()
-        for i, a in enumerate((site_xpos, xmat, xanchor, ctrl)):
+        for i, a in enumerate((site_xpos, xmat, xanchor, ctrl, self.prm)):
             self._buf.set_arg(i, memoryview(a.reshape(-1)))  # type: ignore[call-arg,arg-type]
         for i, a in enumerate((qfrc, self.length, self.force)):
             self._buf.set_res(i, memoryview(a.reshape(-1)))  # type: ignore[call-arg,arg-type]

@@ -104,10 +104,13 @@ class SimRobot(Robot):
         if native_tendons is not True and bare is not None and supported(full):
             bd = mujoco.MjData(bare)
             ctrl = np.zeros(full.nu)
-            tf = TendonForces(full, self.plant.tendon_paths, bd.site_xpos, bd.xmat,
-                              bd.xanchor, ctrl, bd.qfrc_applied,
-                              native=native_tendons is None)
-            if tf.compiled or native_tendons is False:
+            try:
+                tf = TendonForces(full, self.plant.tendon_paths, bd.site_xpos, bd.xmat,
+                                  bd.xanchor, ctrl, bd.qfrc_applied,
+                                  native=native_tendons is None)
+            except ValueError:  # a routing the kernel does not cover: MuJoCo's tendons
+                tf = None
+            if tf is not None and (tf.compiled or native_tendons is False):
                 self.tendons = tf
         #: The stepped MuJoCo model: the robot's, or the same without its tendons.
         self.model: mujoco.MjModel = full if self.tendons is None or bare is None else bare
