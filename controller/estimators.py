@@ -3,8 +3,9 @@
 Every run (and every replay) compares them on identical data:
 
 - ``tendon``: q = M^-1 alpha from the motor encoders (the conventional method);
-- ``paper``: the seed paper's EKF per IMU (Algorithm 1 as published), then
-  theta/phi from adjacent disks;
+- ``paper``: the seed paper's EKF per IMU (Algorithm 1 with its published
+  constants; renormalised, with the covariance mapped through the
+  normalisation), then theta/phi from adjacent disks;
 - ``tdcr``: our single-IMU filter per IMU, then the same multi-IMU step;
 - ``fused``: one PCC-constrained filter over all IMUs with gyro-bias states and
   a weak tendon prior (:mod:`estimation.fused`).

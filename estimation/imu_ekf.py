@@ -331,6 +331,16 @@ class PaperEkf(_StreamingFilter):
     the state actually kept; and input hygiene: NaN/inf samples are rejected
     and counted (and, if limits are given, clipped ones).
 
+    A limitation of the published algorithm, kept as published: the
+    accelerometer does not observe the rotation about the vertical, so U makes
+    P grow there without bound (by about 10 per second at 1 kHz), and any
+    misalignment of that large variance with the current yaw direction (the
+    additive quaternion correction leaves some) lets accelerometer residuals
+    turn the heading. On the sim's durability attitude sequence it reached
+    37 deg on one IMU within 90 s; removing P's yaw component each step
+    stopped it (under 1 deg), but that changes the algorithm, so it is not
+    done here.
+
     Args:
         q0: Explicit initial quaternion; default: static initialisation.
         gyr_saturation: Gyro magnitude per axis treated as clipped [rad/s].
