@@ -29,7 +29,8 @@ from hardware.messages import MotorCommand
 from hardware.sim.config import load_sim_config
 from hardware.sim.plant import SimRobot
 
-PARTS = ("clamp", "drive", "mj_step1", "tendon forces", "mj_step2", "imu", "mocap", "read")
+PARTS = ("clamp", "drive", "mj_step1|mj_step", "tendon forces", "mj_step2", "imu", "mocap",
+         "read")
 
 
 def breakdown(r: SimRobot, cmds: list[MotorCommand]) -> np.ndarray:
@@ -107,11 +108,11 @@ def main() -> None:
         print("note: no compiled tendon kernel here (no C compiler?); both paths are MuJoCo's")
     print(f"per tick, bent and moving [us]: median (mean), {len(cmds) - len(cmds) // 2} ticks")
     cols = {name: breakdown(r, cmds) for name, r in robots.items()}
-    print(f"{'part':15s}" + "".join(f"{n:>22s}" for n in cols))
+    print(f"{'part':17s}" + "".join(f"{n:>22s}" for n in cols))
     for j, part in enumerate(PARTS):
-        print(f"{part:15s}" + "".join(f"{np.median(c[:, j]):12.1f} ({np.mean(c[:, j]):6.1f})"
+        print(f"{part:17s}" + "".join(f"{np.median(c[:, j]):12.1f} ({np.mean(c[:, j]):6.1f})"
                                       for c in cols.values()))
-    print(f"{'sum of means':15s}" + "".join(f"{np.sum(np.mean(c, axis=0)):21.1f} "
+    print(f"{'sum of means':17s}" + "".join(f"{np.sum(np.mean(c, axis=0)):21.1f} "
                                            for c in cols.values()))
     runs: dict[str, list[float]] = {n: [] for n in robots}
     for _ in range(max(1, args.repeats)):

@@ -24,7 +24,9 @@ writes as JSON with ``--json``):
   motion capture, written at the control rate (1 kHz by default) with a
   moving command; the best of 3 runs with the garbage collector off during
   the timed loop, as :mod:`timeit` does (every run, and 3 with it on, are
-  listed under ``real_time``). Target: >= 10.
+  listed under ``real_time``, with ``tendon_forces``: whether the plant
+  stepped MuJoCo's own tendons or the compiled tendon kernel of
+  :class:`hardware.sim.motors.TendonForces`). Target: >= 10.
 - ``timestep_study``: the same bend manoeuvre (every section swinging to
   0.7 of its bend limit, then held) at 1/4, 1/2, 1 and 2 times the
   configured timestep (control rate halved for the last, since one write
@@ -271,7 +273,9 @@ def real_time_factor(desc: RobotDescription, cfg: SimConfig, seconds: float, see
             gc.disable()
     best = max(runs[False])
     return {"real_time_factor": best, "us_per_tick": 1e6 / (best * rate),
-            "control_rate_hz": rate, "runs": runs[False], "runs_gc_on": runs[True]}
+            "control_rate_hz": rate, "runs": runs[False], "runs_gc_on": runs[True],
+            "tendon_forces": "MuJoCo" if robot.tendons is None else
+            ("compiled kernel" if robot.tendons.compiled else "kernel (CasADi VM)")}
 
 
 def timestep_study(desc: RobotDescription, cfg: SimConfig, seed: int,
@@ -391,6 +395,8 @@ def table(res: dict[str, Any]) -> str:
                  f"at {rt['control_rate_hz']:g} Hz", ""))
     rows.append(("  runs, GC off / GC on", ", ".join(f"{r:.1f}" for r in rt["runs"]),
                  ", ".join(f"{r:.1f}" for r in rt["runs_gc_on"]), ""))
+    if "tendon_forces" in rt:
+        rows.append(("  tendon forces from", str(rt["tendon_forces"]), "", ""))
     for e in res.get("timestep_study", []):
         val = ("diverged" if not e["stable"] else
                f"{e['tip_rms_diff_mm']:.3f} / {e['rest_tip_diff_mm']:.3f}")
