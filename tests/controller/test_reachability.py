@@ -202,13 +202,14 @@ def test_refusal_by_a_motor_rate(checker: ReachabilityChecker, desc: RobotDescri
 
 
 def test_configuration_reference_beyond_a_bend_cone(checker: ReachabilityChecker) -> None:
-    ref = StaticPoses(planar_shapes([[0.3, 1.7, 0.3]]), "configuration", 2.0, 2.0,
+    # a slow move, so the cone and not the motor rate is what it breaks first
+    ref = StaticPoses(planar_shapes([[0.3, 1.7, 0.3]]), "configuration", 2.0, 8.0,
                       start=np.zeros(6))
     with pytest.raises(UnreachableReference) as err:
         checker.check(ref)
     e = err.value
     assert e.limit == "section 2 bend cone"
-    assert 0.0 < e.t < 2.0  # refused while moving there, before it gets there
+    assert 0.0 < e.t < 8.0  # refused while moving there, before it gets there
     theta = math.degrees(float(_q(ref.sample(e.t))[3]))
     assert theta > 88.5
     assert f"section 2 bend cone (sections[1]): theta {theta:.1f} deg > max_bend 88.5 deg" in str(e)
