@@ -118,7 +118,10 @@ def main() -> None:
     ap.add_argument("--rate-hz", type=float, default=1000.0)
     ap.add_argument("--mocap-hz", type=float, default=240.0)
     ap.add_argument("--shape-hz", type=float, default=50.0)
-    ap.add_argument("--batch-ticks", type=int, default=100)
+    ap.add_argument("--batch-ticks", type=int, default=None,
+                    help="ticks per motors/timing batch (default: the file-only cadence)")
+    ap.add_argument("--slow-s", type=float, default=None,
+                    help="period of the other entities [s] (default: the file-only cadence)")
     args = ap.parse_args()
     if args.ticks < 20000:
         ap.error("--ticks must be >= 20000")
@@ -126,7 +129,7 @@ def main() -> None:
     data = synthetic(kin, args.ticks, args.rate_hz, args.mocap_hz)
     print(f"telemetry cost: {args.ticks} ticks at {args.rate_hz:g} Hz, {len(ESTIMATORS)} "
           f"estimators, 3 IMUs, {kin.desc.n_motors} motors, mocap {args.mocap_hz:g} Hz, shapes "
-          f"{args.shape_hz:g} Hz, batch {args.batch_ticks} ticks; load average "
+          f"{args.shape_hz:g} Hz; load average "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     print(f"{'run':>4} {'wall us/tick':>13} {'thread CPU':>11} {'process CPU':>12} "
           f"{'p99 us':>7} {'max us':>7} {'close ms':>9} {'sends':>6} {'MB':>6}")
@@ -135,7 +138,11 @@ def main() -> None:
         for r in range(args.repeat):
             base_thread, base_proc = drive(_Null(), data)
             tel = Telemetry(Path(tmp) / f"run{r}", kin, ESTIMATORS, rate_hz=args.rate_hz,
-                            shape_hz=args.shape_hz, batch_ticks=args.batch_ticks)
+                            shape_hz=args.shape_hz, batch_ticks=args.batch_ticks,
+                            slow_s=args.slow_s)
+            if r == 0:
+                print(f"cadence: motors and timing every {tel.batch_ticks} ticks, the rest "
+                      f"every {tel.slow_batches} batches")
             per_tick = np.zeros(args.ticks)
             th, pr = drive(tel, data, per_tick)
             c0 = time.perf_counter()

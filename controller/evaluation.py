@@ -3,8 +3,9 @@
 At every motion-capture sample the evaluator compares the truth tip with the
 reference (tracking), the feedback estimate with the reference (control error)
 and every estimator's tip with the truth (estimation), and keeps a decimated
-trace for plots. The loop and ``tdcr replay`` call the same code on the same
-data, so a replay reproduces the run's estimation metrics exactly.
+trace of bounded size for plots. The loop and ``tdcr replay`` call the same
+code on the same data, so a replay reproduces the run's estimation metrics
+exactly.
 """
 
 from __future__ import annotations
@@ -33,30 +34,51 @@ Array = NDArray[np.float64]
 
 
 class Trace:
-    """Decimated series for plots (about 50 Hz), in one growable float64 buffer.
+    """Decimated series for plots, in one fixed float64 buffer (bounded memory).
 
     A row is t, ref (3), ref_rp (2), truth (3), truth_rp (2), payload, then per
-    estimator its tip (3) and error (1): about 27 floats, so an 1800 s run's
-    trace stays near 20 MB.
+    estimator its tip (3) and error (1). The buffer holds at most ``budget``
+    rows: when it is full every other row is dropped and from then on only
+    every ``stride``-th offered row is kept, so the rows stay evenly spaced and
+    a run of any length keeps the same memory (about 6 MB at the default
+    budget with 3 estimators). Metrics never come from here: they are
+    accumulated at the full motion-capture rate.
 
     Args:
         estimators: Estimator names, in column order.
+        budget: Most rows kept [-] (even, >= 2).
+
+    Raises:
+        ValueError: For a budget that is odd or below 2.
     """
 
     _BASE = 12  # t, ref 3, ref_rp 2, truth 3, truth_rp 2, payload
+    DEFAULT_BUDGET = 1 << 15
 
-    def __init__(self, estimators: Sequence[str]) -> None:
+    def __init__(self, estimators: Sequence[str], budget: int = DEFAULT_BUDGET) -> None:
+        if budget < 2 or budget % 2:
+            raise ValueError(f"Trace budget {budget}: expected an even number of rows >= 2")
         self.names = tuple(estimators)
         self.width = self._BASE + 4 * len(self.names)
-        self._buf = np.empty((1024, self.width))
+        self.budget = budget
+        # np.empty maps pages lazily: a short run touches only the rows it writes.
+        self._buf = np.empty((budget, self.width))
         self.n = 0
+        self.stride = 1
+        self.offered = 0
 
     def add(self, t: float, ref: Array | None, ref_rp: Array | None, truth: Array,
             truth_rp: Sequence[float], payload_kg: float, est: dict[str, Array],
             err: dict[str, float]) -> None:
-        """Append one row (None references are stored as NaN)."""
-        if self.n == self._buf.shape[0]:
-            self._buf = np.concatenate([self._buf, np.empty_like(self._buf)])
+        """Offer one row (None references are stored as NaN); every ``stride``-th is kept."""
+        k = self.offered
+        self.offered = k + 1
+        if k % self.stride:
+            return
+        if self.n == self.budget:
+            self._halve()
+            if k % self.stride:
+                return
         r = self._buf[self.n]
         r[0] = t
         r[1:4] = np.nan if ref is None else ref
@@ -69,6 +91,13 @@ class Trace:
             r[c:c + 3] = est[name]
             r[c + 3] = err[name]
         self.n += 1
+
+    def _halve(self) -> None:
+        """Keep every other row, in place, and double the stride."""
+        half = self.n // 2
+        self._buf[:half] = self._buf[0 : self.n : 2]
+        self.n = half
+        self.stride *= 2
 
     def __len__(self) -> int:
         return self.n

@@ -55,7 +55,7 @@ def build_report(exp: Experiment, backend: str, run_dir: Path, res: LoopResult,
             "real_time_factor": _r(rtf),
             "wall_s": _r(res.wall_time),
             "ticks": res.ticks,
-            "peak_rss_mb": _r(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0),
+            "peak_rss_mb": _r(peak_rss_mb()),
         },
         "health": res.health,
         "ik": res.ik_summary,
@@ -83,6 +83,11 @@ def build_report(exp: Experiment, backend: str, run_dir: Path, res: LoopResult,
     if extra:
         report.update(extra)
     return report
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far [MB] (Linux reports kB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def cycle_trend(cycles: list[dict[str, Any]]) -> dict[str, Any]:

@@ -25,7 +25,7 @@ from controller.experiments import Experiment
 from controller.loop import ControlLoop, LoopResult
 from controller.reachability import check_reachable
 from controller.recording import SensorRecorder
-from controller.report import build_report, summary_table, write_report
+from controller.report import build_report, peak_rss_mb, summary_table, write_report
 from estimation.kinematics import Kinematics
 from hardware.description import RobotDescription, load_description
 from hardware.errors import ConfigError
@@ -206,6 +206,8 @@ def run_experiment(exp: Experiment, opts: RunOptions) -> tuple[dict[str, Any], P
     write_report(report, run_dir / "report.json")
     save_trace(res, run_dir / "trace.npz")
     report["plots"] = [p.name for p in render_plots(run_dir)]
+    # The peak again, now that the trace is saved and the plots are drawn.
+    report["timing"]["peak_rss_mb"] = round(peak_rss_mb(), 4)
     write_report(report, run_dir / "report.json")
     if opts.json_path is not None:
         opts.json_path.parent.mkdir(parents=True, exist_ok=True)

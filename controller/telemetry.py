@@ -63,7 +63,12 @@ BACKBONE_POINTS_PER_SECTION = 10
 TRAIL_S = 2.0  # trail length behind each tip [s]
 TRAIL_HZ = 15.0  # largest rate of trail points [Hz]
 _EPS_T = 1e-9  # slack on the shape period against float rounding [s]
-SLOW_S = 0.4  # the slow entities are sent about this often (a whole number of batches) [s]
+# Send cadence [s]: (batch: motors and timing, slow: everything else, a whole number of
+# batches). Every chunk sent costs tens of microseconds, and the file sink keeps about 1 kB
+# of index per chunk until it writes the .rrd footer at close, so a file-only run sends few,
+# large chunks (about 7 a second: 1800 s keep ~14 MB); a live viewer gets fresher data.
+FILE_CADENCE_S = (0.5, 8.0)
+LIVE_CADENCE_S = (0.1, 0.4)
 _RAD2DEG = 180.0 / math.pi
 
 #: The entity tree: (path, what is logged there, unit, rate). ``<est>`` is an
@@ -231,22 +236,37 @@ class _ScalarEntity(NamedTuple):
 
 
 class _ScalarGroup:
-    """Rows of scalars sharing one time column, sent entity by entity."""
+    """Rows of scalars sharing one time column, sent entity by entity.
+
+    Rows go into two Python lists (times, and the values of every row end to
+    end): an append costs tens of nanoseconds where a numpy item assignment
+    costs hundreds, and the lists become arrays once per send. A group is sent
+    by its schedule, or early when it holds ``capacity`` rows.
+    """
+
+    __slots__ = ("capacity", "entities", "t", "v", "width")
 
     def __init__(self, capacity: int, width: int, entities: Sequence[_ScalarEntity]) -> None:
         self.capacity = capacity
-        self.t = np.zeros(capacity)
-        self.data = np.zeros((capacity, width))
+        self.width = width
+        self.t: list[float] = []
+        self.v: list[float] = []
         self.entities = tuple(entities)
-        self.n = 0
+
+    @property
+    def n(self) -> int:
+        """Rows held [-]."""
+        return len(self.t)
 
     def flush(self, tel: Telemetry) -> None:
-        n = self.n
+        n = len(self.t)
         if n == 0:
             return
-        self.n = 0
-        indexes = [_Times(TIMELINE, self.t[:n])]
-        block = self.data[:n]
+        times = np.array(self.t, dtype=np.float64)
+        block = np.array(self.v, dtype=np.float64).reshape(n, self.width)
+        self.t.clear()
+        self.v.clear()
+        indexes = [_Times(TIMELINE, times)]
         d = tel._c["scalars"]
         for e in self.entities:
             vals = block[:, e.cols]  # fancy indexing: a fresh copy
@@ -564,12 +584,14 @@ def _rotation_to_up(g: tuple[float, float, float]) -> tuple[list[float], float]:
 class Telemetry:
     """Everything a run shows in the rerun viewer, written to ``run_dir/recording.rrd``.
 
-    Two cadences keep the number of rerun chunks (each costs tens of
-    microseconds whatever its size) low: the motors and the timing are sent
+    Two cadences keep the number of rerun chunks low (each costs tens of
+    microseconds whatever its size, and about 1 kB of footer index held by
+    the file sink until :meth:`close`): the motors and the timing are sent
     every ``batch_ticks`` ticks; everything else (raw IMU, errors, attitude,
     shapes and tips, the command) every ``slow_batches`` batches (about
-    ``SLOW_S``), an even share of it with each batch. :meth:`close` and :meth:`flush` send
-    everything.
+    ``slow_s``), an even share of it with each batch. The defaults are
+    :data:`FILE_CADENCE_S` for a file-only run and :data:`LIVE_CADENCE_S` with
+    a viewer. :meth:`close` and :meth:`flush` send everything.
 
     Args:
         run_dir: The run directory (created if missing).
@@ -577,7 +599,9 @@ class Telemetry:
         estimators: Estimator names, in display order (entity-path safe).
         rate_hz: Control rate, to size the buffers [Hz].
         shape_hz: Largest rate of the 3-D shapes [Hz].
-        batch_ticks: Ticks per batch of the motors and timing entities [-].
+        batch_ticks: Ticks per batch of the motors and timing entities [-]
+            (None: the cadence's batch period at ``rate_hz``).
+        slow_s: Period of the other entities [s] (None: the cadence's).
         spawn: Start a viewer on 127.0.0.1 and stream to it.
         connect: Stream to a running viewer (loopback URL or port, see
             :func:`loopback_url`), or None.
@@ -599,11 +623,19 @@ class Telemetry:
     """
 
     def __init__(self, run_dir: Path, kin: Kinematics, estimators: Sequence[str],
-                 rate_hz: float = 1000.0, shape_hz: float = 50.0, batch_ticks: int = 100,
-                 spawn: bool = False, connect: str | None = None, name: str = "tdcr") -> None:
+                 rate_hz: float = 1000.0, shape_hz: float = 50.0, batch_ticks: int | None = None,
+                 spawn: bool = False, connect: str | None = None, name: str = "tdcr",
+                 slow_s: float | None = None) -> None:
         for key, v in (("rate_hz", rate_hz), ("shape_hz", shape_hz)):
             if not (math.isfinite(v) and v > 0.0):
                 raise ConfigError("telemetry", key, v, "a finite rate > 0 Hz")
+        cadence = LIVE_CADENCE_S if (spawn or connect is not None) else FILE_CADENCE_S
+        if batch_ticks is None:
+            batch_ticks = max(1, round(cadence[0] * rate_hz))
+        if slow_s is None:
+            slow_s = cadence[1]
+        if not (math.isfinite(slow_s) and slow_s > 0.0):
+            raise ConfigError("telemetry", "slow_s", slow_s, "a finite period > 0 s")
         if not isinstance(batch_ticks, int) or batch_ticks < 1:
             raise ConfigError("telemetry", "batch_ticks", batch_ticks, "an integer >= 1")
         names = tuple(estimators)
@@ -621,7 +653,7 @@ class Telemetry:
         self.rate_hz = float(rate_hz)
         self.shape_hz = float(shape_hz)
         self.batch_ticks = batch_ticks
-        self.slow_batches = max(1, round(SLOW_S * self.rate_hz / batch_ticks))
+        self.slow_batches = max(1, round(slow_s * self.rate_hz / batch_ticks))
         self.n_q = kin.n_q
         self.n_motors = desc.n_motors
         self.n_imus = desc.n_imus
@@ -676,8 +708,7 @@ class Telemetry:
         # The last two truth tips (t [s], x, y, z [m]), to interpolate to a frame's time.
         self._gt_last: tuple[float, float, float, float] | None = None
         self._gt_prev: tuple[float, float, float, float] | None = None
-        self._tip_ref = np.zeros(3)
-        self._have_tip_ref = False
+        self._tip_ref: list[float] | None = None  # the latest reference tip [m]
         self._qp_status: float | None = None
         self._last_t = -math.inf
 
@@ -824,23 +855,16 @@ class Telemetry:
         if self._closed:
             raise DataError("telemetry: tick() after close()")
         g = self._g_tick
-        i = g.n
-        g.t[i] = t
-        row = g.data[i]
-        m = self.n_motors
-        row[:m] = motor_cmd
-        row[m : 2 * m] = motor_meas
-        row[2 * m] = qp_solve_s
-        row[2 * m + 1] = tick_s
-        g.n = i + 1
+        g.t.append(t)
+        v = g.v
+        v += motor_cmd.tolist()
+        v += motor_meas.tolist()
+        v.append(qp_solve_s)
+        v.append(tick_s)
         if qp_status != self._qp_status:
             self._status_change(t, float(qp_status))
         self._last_t = t
-        if tip_ref is None:
-            self._have_tip_ref = False
-        else:
-            self._tip_ref[:] = tip_ref
-            self._have_tip_ref = True
+        self._tip_ref = None if tip_ref is None else np.asarray(tip_ref, dtype=float).tolist()
         if imu:
             newest = imu[-1][1]
             gi = self._g_imu
@@ -850,11 +874,11 @@ class Telemetry:
                     self.imu_rejected += 1
                     continue
                 grp = gi[k]
-                n = grp.n
-                grp.t[n] = t - (newest - ts)
-                grp.data[n] = gyro + acc
-                grp.n = n + 1
-                if grp.n == grp.capacity:
+                grp.t.append(t - (newest - ts))
+                d = grp.v
+                d += gyro
+                d += acc
+                if len(grp.t) == grp.capacity:
                     grp.flush(self)
         if t - self._last_shape_t >= self._shape_dt - _EPS_T:
             self._last_shape_t = t
@@ -864,7 +888,7 @@ class Telemetry:
                 raise DataError(f"telemetry: tick() got no q for estimator {exc}; "
                                 f"expected {list(self.estimators)}") from None
         self.ticks += 1
-        if g.n == g.capacity:
+        if len(g.t) == g.capacity:
             self._batch()
         self.cost_s += time.perf_counter() - c0
 
@@ -872,14 +896,12 @@ class Telemetry:
         """Record a QP status change as a step (old value just before, new at t)."""
         g = self._g_status
         if self._qp_status is not None:
-            g.t[g.n] = self._last_t
-            g.data[g.n, 0] = self._qp_status
-            g.n += 1
-        g.t[g.n] = t
-        g.data[g.n, 0] = status
-        g.n += 1
+            g.t.append(self._last_t)
+            g.v.append(self._qp_status)
+        g.t.append(t)
+        g.v.append(status)
         self._qp_status = status
-        if g.n >= g.capacity - 1:
+        if len(g.t) >= g.capacity - 1:
             g.flush(self)
 
     def _truth_at(self, t: float) -> tuple[float, float, float] | None:
@@ -906,48 +928,49 @@ class Telemetry:
         fast = self._shape
         bb, cen, qt, tip, rp = self._shape_views
         ga = self._g_frame
-        ne = len(self.estimators)
-        n_q = self.n_q
-        ia = ga.n
-        ga.t[ia] = t
-        arow = ga.data[ia]
-        arow[:n_q] = q_cmd
         truth = self._truth_at(t)
-        ge = self._g_err
-        erow = ge.data[ge.n]
-        for k, e in enumerate(self.estimators):
+        rolls: list[float] = []
+        pitches: list[float] = []
+        errs: list[float] = []
+        for e in self.estimators:
             fast(q[e])
             g = self._g_shape[e]
             i = g.add(t, tip)
             g.backbone[i] = bb
             g.centers[i] = cen
             g.quats[i] = qt
-            arow[n_q + k] = rp[0]
-            arow[n_q + ne + k] = rp[1]
+            r, p = rp.tolist()
+            rolls.append(r)
+            pitches.append(p)
             if truth is not None:
-                erow[k] = math.sqrt((tip[0] - truth[0]) ** 2 + (tip[1] - truth[1]) ** 2
-                                    + (tip[2] - truth[2]) ** 2)
+                x, y, z = tip.tolist()
+                errs.append(math.sqrt((x - truth[0]) ** 2 + (y - truth[1]) ** 2
+                                      + (z - truth[2]) ** 2))
             if g.n == g.capacity:
                 g.flush(self)
-        ga.n = ia + 1
-        if ga.n == ga.capacity:
+        ga.t.append(t)
+        av = ga.v
+        av += np.asarray(q_cmd, dtype=float).tolist()
+        av += rolls
+        av += pitches
+        if len(ga.t) == ga.capacity:
             ga.flush(self)
         if truth is not None:
-            ge.t[ge.n] = t
-            ge.n += 1
-            if ge.n == ge.capacity:
+            ge = self._g_err
+            ge.t.append(t)
+            ge.v += errs
+            if len(ge.t) == ge.capacity:
                 ge.flush(self)
         self.shape_frames += 1
         if rp_ref is not None:
             gr = self._g_rp_ref
-            gr.t[gr.n] = t
-            gr.data[gr.n] = rp_ref
-            gr.n += 1
-            if gr.n == gr.capacity:
+            gr.t.append(t)
+            gr.v += np.asarray(rp_ref, dtype=float).tolist()
+            if len(gr.t) == gr.capacity:
                 gr.flush(self)
-        if self._have_tip_ref:
+        if self._tip_ref is not None:
             gs = self._g_ref_shape
-            gs.add(t, self._tip_ref)
+            gs.add(t, np.array(self._tip_ref))
             if gs.n == gs.capacity:
                 gs.flush(self)
 
@@ -974,22 +997,18 @@ class Telemetry:
         self._gt_prev = self._gt_last
         self._gt_last = (t_ref, px, py, pz)
         g = self._g_truth
-        i = g.n
-        g.t[i] = t_ref
-        row = g.data[i]
+        g.t.append(t_ref)
         w, x, y, z = gt.tip.quat
-        row[0] = math.atan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
-        row[1] = math.asin(max(-1.0, min(1.0, -2 * (x * z - w * y))))
-        g.n = i + 1
-        if g.n == g.capacity:
+        g.v.append(math.atan2(2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+        g.v.append(math.asin(max(-1.0, min(1.0, -2 * (x * z - w * y)))))
+        if len(g.t) == g.capacity:
             g.flush(self)
-        if self._have_tip_ref:
+        r = self._tip_ref
+        if r is not None:
             gk = self._g_track
-            r = self._tip_ref
-            gk.t[gk.n] = t_ref
-            gk.data[gk.n, 0] = math.sqrt((r[0] - px) ** 2 + (r[1] - py) ** 2 + (r[2] - pz) ** 2)
-            gk.n += 1
-            if gk.n == gk.capacity:
+            gk.t.append(t_ref)
+            gk.v.append(math.sqrt((r[0] - px) ** 2 + (r[1] - py) ** 2 + (r[2] - pz) ** 2))
+            if len(gk.t) == gk.capacity:
                 gk.flush(self)
         if t_ref - self._last_truth_shape_t >= self._shape_dt - _EPS_T:
             self._truth_shape(gt, t_ref)

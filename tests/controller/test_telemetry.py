@@ -103,9 +103,9 @@ def column(path: Path, entity: str, component: str) -> tuple[np.ndarray, list]:
 
 @pytest.fixture(scope="module")
 def recorded(kin, tmp_path_factory):
-    """A 3000-tick session (3 s), closed."""
+    """A 3000-tick session (3 s) at the live cadence (0.1 s, 0.4 s), closed."""
     tmp = tmp_path_factory.mktemp("tel")
-    tel = session(kin, tmp, 3000)
+    tel = session(kin, tmp, 3000, batch_ticks=100, slow_s=0.4)
     return tel
 
 
@@ -168,7 +168,7 @@ def test_entities_are_batched_one_chunk_per_batch(recorded):
     assert chunk_rows(recorded.path, "/health/time_s") == [100] * 30
     # Everything else: one chunk every slow_batches batches (the first one may be shorter:
     # the slow groups take turns, a share per batch).
-    assert recorded.slow_batches == round(T.SLOW_S * RATE / 100)
+    assert recorded.slow_batches == round(0.4 * RATE / 100)
     slow = 100 * recorded.slow_batches
     for entity, per_tick in (("/imu/2/gyro", 1.0), ("/attitude/roll_deg/truth", 1 / MOCAP_EVERY),
                              ("/world/robot/paper", 1 / 20), ("/errors/tip_mm/fused", 1 / 20)):
@@ -196,7 +196,8 @@ def test_no_rr_log_per_tick(kin, tmp_path, monkeypatch):
                         lambda *a, **k: (sends.append(a[0]), orig(*a, **k)))
     qs = {e: np.zeros(6) for e in ESTS}
     n_batches = 2 * tel.slow_batches
-    for k in range(100 * n_batches):
+    b = tel.batch_ticks
+    for k in range(b * n_batches):
         tel.tick(k / RATE, qs, qs["paper"], None, None, (), np.zeros(6), np.zeros(6), 0, 0.0,
                  0.0)
     assert calls == []
@@ -209,7 +210,30 @@ def test_no_rr_log_per_tick(kin, tmp_path, monkeypatch):
     tel.close()  # sends what is pending
     assert sends.count("motors") == n_batches  # nothing was pending there
     assert all(2 <= sends.count(e) <= 3 for e in slow)
-    assert rows_by_entity(tel.path)["/control/q_cmd"] == 100 * n_batches // 20
+    assert rows_by_entity(tel.path)["/control/q_cmd"] == b * n_batches // 20
+
+
+def test_cadence_defaults_file_only_and_live(kin, tmp_path):
+    # A file-only run sends few, large chunks; a live viewer gets the faster cadence.
+    tel = Telemetry(tmp_path / "file", kin, ESTS, rate_hz=RATE)
+    assert tel.batch_ticks == round(T.FILE_CADENCE_S[0] * RATE)
+    assert tel.slow_batches == round(T.FILE_CADENCE_S[1] * RATE / tel.batch_ticks)
+    tel.close()
+    tel = Telemetry(tmp_path / "slow", kin, ESTS, rate_hz=200.0, batch_ticks=7, slow_s=0.35)
+    assert tel.batch_ticks == 7 and tel.slow_batches == 10
+    tel.close()
+    assert T.LIVE_CADENCE_S[0] < T.FILE_CADENCE_S[0] and T.LIVE_CADENCE_S[1] < T.FILE_CADENCE_S[1]
+
+
+def test_file_cadence_sends_few_chunks(kin, tmp_path):
+    # A few chunks a second at the file cadence (each holds ~1 kB of footer index in the
+    # file sink until close), where the live cadence sends about 75.
+    tel = session(kin, tmp_path, 16000, t0=0.0)
+    batch_s, slow_s = T.FILE_CADENCE_S
+    # 2 entities per batch, 23 slow ones per slow period, and the partial ones at close.
+    assert tel.sends <= 16.0 * (2 / batch_s + 23 / slow_s) + 25
+    rows = rows_by_entity(tel.path)
+    assert rows["/motors"] == 16000 and rows["/imu/0/gyro"] == 16000
 
 
 def test_shapes_are_at_most_shape_hz(recorded):
@@ -344,6 +368,8 @@ def test_bad_configuration_is_refused(kin, tmp_path):
         Telemetry(tmp_path / "b", kin, ("a/b",))
     with pytest.raises(ConfigError, match="batch_ticks"):
         Telemetry(tmp_path / "c", kin, ESTS, batch_ticks=0)
+    with pytest.raises(ConfigError, match="slow_s"):
+        Telemetry(tmp_path / "c", kin, ESTS, slow_s=math.inf)
     with pytest.raises(ConfigError, match="shape_hz"):
         Telemetry(tmp_path / "d", kin, ESTS, shape_hz=0.0)
     with pytest.raises(ConfigError, match="spawn/connect"):
