@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from typing import Literal
 
 import numpy as np
 import pytest
@@ -11,7 +10,7 @@ import pytest
 from controller.evaluation import Evaluator, Trace
 from estimation.kinematics import Kinematics
 from hardware.messages import GroundTruth, Pose
-from trajectories.base import Reference, ReferenceSample
+from trajectories.base import Kind, Reference, ReferenceSample
 
 NAMES = ("a", "b")
 
@@ -77,7 +76,7 @@ def test_none_references_are_nan():
 class _Fixed:
     """A constant tip-position reference."""
 
-    kind: Literal["position"] = "position"
+    kind: Kind = "position"
     duration = 1e9
 
     def __init__(self, p: np.ndarray) -> None:
