@@ -4,14 +4,22 @@ This is the only module of tdcr that imports rerun. The entity tree is stable
 and documented in ``docs/telemetry.md``; :data:`ENTITY_TREE` lists it in code.
 
 Cost model (rerun-sdk 0.41, measured in ``bench/telemetry_cost.py``): one
-``rr.log`` costs tens of microseconds, and so does every chunk sent, whatever
-its size, so nothing is logged per tick and chunks are few. Every value goes
-into a preallocated numpy buffer. Every ``batch_ticks`` ticks the motors and
-the timing are sent once each with ``send_columns``; everything else (raw IMU,
-errors, attitude, shapes and tips, the command) about every ``SLOW_S`` seconds.
-Shapes are computed at no more than ``shape_hz`` by one compiled CasADi
-function per estimator. Arrow arrays are built directly from copies of the
-buffers, so the buffers are reused at once.
+``rr.log`` costs tens of microseconds, and so does every chunk sent (about
+35 us plus a few tens of nanoseconds per row), so nothing is logged per tick
+and chunks are few. Scalars go into Python lists (an append costs tens of
+nanoseconds, a numpy item assignment hundreds) that become arrays once per
+send; shapes go into preallocated numpy buffers. Every ``batch_ticks`` ticks
+the motors and the timing are sent once each with ``send_columns``; everything
+else (raw IMU, errors, attitude, shapes and tips, the command) about every
+``slow_s`` seconds (:data:`FILE_CADENCE_S`, or :data:`LIVE_CADENCE_S` with a
+viewer). Shapes are computed at no more than ``shape_hz`` by one compiled
+CasADi function per estimator. Arrow arrays are built directly from fresh
+arrays, so the buffers are reused at once.
+
+Memory: the buffers are bounded (one slow period of data); the file sink keeps
+about 1 kB of index per chunk until it writes the ``.rrd`` footer at
+:meth:`Telemetry.close`, which is why a file-only run sends few chunks (about
+7 a second, ~14 MB over 1800 s).
 
 Timeline ``time`` is the reference time [s] given by the control loop (negative
 during calibration and settling). Values are SI unless the entity name says
@@ -262,8 +270,9 @@ class _ScalarGroup:
         n = len(self.t)
         if n == 0:
             return
-        times = np.array(self.t, dtype=np.float64)
-        block = np.array(self.v, dtype=np.float64).reshape(n, self.width)
+        # fromiter: about a third faster than np.array on a list of floats.
+        times = np.fromiter(self.t, dtype=np.float64, count=n)
+        block = np.fromiter(self.v, dtype=np.float64, count=len(self.v)).reshape(n, self.width)
         self.t.clear()
         self.v.clear()
         indexes = [_Times(TIMELINE, times)]
@@ -864,7 +873,7 @@ class Telemetry:
         if qp_status != self._qp_status:
             self._status_change(t, float(qp_status))
         self._last_t = t
-        self._tip_ref = None if tip_ref is None else np.asarray(tip_ref, dtype=float).tolist()
+        self._tip_ref = None if tip_ref is None else tip_ref.tolist()
         if imu:
             newest = imu[-1][1]
             gi = self._g_imu
@@ -992,8 +1001,7 @@ class Telemetry:
         c0 = time.perf_counter()
         if self._closed:
             raise DataError("telemetry: truth() after close()")
-        p = gt.tip.position
-        px, py, pz = float(p[0]), float(p[1]), float(p[2])
+        px, py, pz = gt.tip.position
         self._gt_prev = self._gt_last
         self._gt_last = (t_ref, px, py, pz)
         g = self._g_truth
