@@ -71,6 +71,7 @@ few percent.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, fields
 from typing import Any
@@ -83,6 +84,7 @@ from scipy.signal import lfilter
 from hardware.errors import ConfigError, SimulationError
 from hardware.messages import ImuSample
 from hardware.schema import Table
+from hardware.sim.motors import compile_c
 
 Array = NDArray[np.float64]
 
@@ -324,6 +326,14 @@ def analytic_allan_variance(p: ImuErrorParams, sensor: str, taus: NDArray[Any]) 
     return np.asarray(n * n / t + a * a * _gm_avar(t, _corr_times(p)) + k * k * t / 3.0)
 
 
+@functools.lru_cache(maxsize=8)
+def _compiled_sample_function(n: int, cmin: tuple[float, ...], cmax: tuple[float, ...],
+                              lsb: tuple[float, ...]) -> ca.Function:
+    """:func:`_sample_function` as compiled C (~0.3 us) where possible, once per process."""
+    fun = _sample_function(n, np.array(cmin), np.array(cmax), np.array(lsb))
+    return compile_c(fun) or fun
+
+
 def _sample_function(n: int, cmin: Array, cmax: Array, lsb: Array) -> ca.Function:
     """One reading of ``n`` IMUs: (T, gyro, acc, err) -> (readings, sum of the inputs).
 
@@ -423,9 +433,12 @@ class ImuModel:
         self._jit = np.empty((nb, n))  # timestamp error [s]
         self._k = 0  # next row of the block
         self._jit_flat: list[float] = []
-        # one reading as a CasADi function on bound buffers (~2 us against ~10 us
-        # of numpy calls); the true values come from _g_in/_a_in or bind()
-        self._fun = _sample_function(n, self._cmin, self._cmax, self._lsb)
+        # one reading as a (compiled) CasADi function on bound buffers (~0.3 us,
+        # 2 us in CasADi's VM, against ~10 us of numpy calls); the true values
+        # come from _g_in/_a_in or bind()
+        self._fun = _compiled_sample_function(n, tuple(self._cmin.tolist()),
+                                              tuple(self._cmax.tolist()),
+                                              tuple(self._lsb.tolist()))
         self._sbuf, self._seval = self._fun.buffer()
         self._g_in = np.zeros(3 * n)
         self._a_in = np.zeros(3 * n)
