@@ -40,9 +40,10 @@ ESTIMATORS = ("tendon", "paper", "fused")
 
 def _wxyz(r: np.ndarray) -> tuple[float, float, float, float]:
     """A rotation matrix as a (w, x, y, z) quaternion (r has trace > -1 here)."""
-    w = math.sqrt(max(1e-12, 1.0 + r[0, 0] + r[1, 1] + r[2, 2])) / 2.0
-    return (w, (r[2, 1] - r[1, 2]) / (4 * w), (r[0, 2] - r[2, 0]) / (4 * w),
-            (r[1, 0] - r[0, 1]) / (4 * w))
+    m = r.tolist()  # Python floats, as the sim delivers them
+    w = math.sqrt(max(1e-12, 1.0 + m[0][0] + m[1][1] + m[2][2])) / 2.0
+    return (w, (m[2][1] - m[1][2]) / (4 * w), (m[0][2] - m[2][0]) / (4 * w),
+            (m[1][0] - m[0][1]) / (4 * w))
 
 
 def synthetic(kin: Kinematics, ticks: int, rate_hz: float, mocap_hz: float,
@@ -54,8 +55,9 @@ def synthetic(kin: Kinematics, ticks: int, rate_hz: float, mocap_hz: float,
     base = 0.4 * np.sin(2 * np.pi * 0.5 * t[:, None] + np.arange(n_q)[None, :])
     q = {e: base + 0.01 * k * rng.standard_normal((pool, n_q)) for k, e in enumerate(ESTIMATORS)}
     m = kin.motor_matrix
-    imu = [tuple(ImuSample(i, float(tk), tuple(rng.normal(0, 0.1, 3)),
-                           tuple(rng.normal((0, 0, 9.81), 0.05))) for i in range(3))
+    # Python floats in the messages, as the sim and the serial link deliver them.
+    imu = [tuple(ImuSample(i, float(tk), tuple(rng.normal(0, 0.1, 3).tolist()),
+                           tuple(rng.normal((0, 0, 9.81), 0.05).tolist())) for i in range(3))
            for tk in t]
     every = max(1, int(round(rate_hz / mocap_hz)))
     truth: list[GroundTruth | None] = []
@@ -65,9 +67,9 @@ def synthetic(kin: Kinematics, ticks: int, rate_hz: float, mocap_hz: float,
             continue
         pd, rd = kin.disk_frames(base[k])
         pt, rt = kin.tip(base[k])
-        truth.append(GroundTruth(float(t[k]), Pose(tuple(pt), _wxyz(rt)),
-                                 tuple(Pose(tuple(p), _wxyz(r)) for p, r in zip(pd, rd,
-                                                                                 strict=True))))
+        truth.append(GroundTruth(float(t[k]), Pose(tuple(pt.tolist()), _wxyz(rt)),
+                                 tuple(Pose(tuple(p.tolist()), _wxyz(r))
+                                       for p, r in zip(pd, rd, strict=True))))
     return {"t": np.arange(ticks) / rate_hz, "q": q, "q_cmd": base,
             "alpha": base @ m.T, "imu": imu, "truth": truth, "pool": pool}
 

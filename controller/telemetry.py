@@ -953,8 +953,8 @@ class Telemetry:
             pitches.append(p)
             if truth is not None:
                 x, y, z = tip.tolist()
-                errs.append(math.sqrt((x - truth[0]) ** 2 + (y - truth[1]) ** 2
-                                      + (z - truth[2]) ** 2))
+                dx, dy, dz = x - truth[0], y - truth[1], z - truth[2]
+                errs.append(math.sqrt(dx * dx + dy * dy + dz * dz))
             if g.n == g.capacity:
                 g.flush(self)
         ga.t.append(t)
@@ -1015,7 +1015,8 @@ class Telemetry:
         if r is not None:
             gk = self._g_track
             gk.t.append(t_ref)
-            gk.v.append(math.sqrt((r[0] - px) ** 2 + (r[1] - py) ** 2 + (r[2] - pz) ** 2))
+            dx, dy, dz = r[0] - px, r[1] - py, r[2] - pz  # products: ** is slow on numpy scalars
+            gk.v.append(math.sqrt(dx * dx + dy * dy + dz * dz))
             if len(gk.t) == gk.capacity:
                 gk.flush(self)
         if t_ref - self._last_truth_shape_t >= self._shape_dt - _EPS_T:
