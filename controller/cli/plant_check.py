@@ -150,9 +150,16 @@ def settle(robot: SimRobot, alpha: Array, max_time: float, tol: float = 2e-6) ->
 
 def random_configurations(desc: RobotDescription, kin: Kinematics, n: int,
                           rng: np.random.Generator) -> list[Array]:
-    """Configurations area-uniform in every bend cone, within the motor stroke."""
+    """Configurations area-uniform in every bend cone, within the motor stroke.
+
+    With elastic tendons also within the load-free tension bounds of
+    ``desc.tendons`` (every tendon taut, no motor past its stall tension),
+    the configurations the IK's tension limit lets the controller command.
+    """
     out: list[Array] = []
     stroke = desc.motors.stroke
+    tp = desc.tendons
+    t0, g = kin.tension_offset, kin.tension_matrix
     while len(out) < n:
         q = []
         for sec in desc.sections:
@@ -160,7 +167,9 @@ def random_configurations(desc: RobotDescription, kin: Kinematics, n: int,
             ph = float(rng.uniform(-math.pi, math.pi))
             q += [th * math.cos(ph), th * math.sin(ph)]
         qa = np.array(q)
-        if float(np.max(np.abs(kin.motor_matrix @ qa))) <= stroke:
+        t = t0 + g @ qa
+        if (float(np.max(np.abs(kin.motor_matrix @ qa))) <= stroke
+                and t.min() >= tp.min_tension and t.max() <= tp.max_tension):
             out.append(qa)
     return out
 
