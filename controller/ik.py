@@ -32,8 +32,9 @@ tolerances OSQP can be off by the box size there):
   of one tick's reach;
 - polishing is always on, and an auxiliary variable pinned to 0 keeps its
   active set non-empty, so it runs on every tick (see :class:`IkSolver`);
-- a polish is accepted only with zero residuals and complementarity; else
-  ADMM goes on at 1e-7 and polishes again (0.1 % of ticks on a 5 cm circle,
+- a polish is accepted only with zero residuals (the dual one down to the
+  KKT solve's roundoff, ``OsqpTuning.polish_dual_tolerance``) and
+  complementarity; else ADMM goes on at 1e-7 and polishes again (0.1 % of ticks on a 5 cm circle,
   1 % on a 15 cm one that keeps the rate limits active); an answer that still
   breaks a limit by a hair is scaled back toward dq = 0 (``scaled_back``);
 - the default tasks carry a posture term, which keeps the null space
@@ -572,6 +573,14 @@ class OsqpTuning:
             problem is scaled here, and re-equilibrating on every P update
             costs about 13 us.
         adaptive_rho: Let OSQP adapt rho (without it ADMM stalls here).
+        polish_dual_tolerance: Accepted dual residual of a polished answer
+            [-]. The polish's KKT solve leaves a roundoff dual residual that
+            grows with the cost's conditioning: about 3e-9 with the loop's
+            weights (position 1000, posture 0.1, damping 1e-4), where a bound
+            of 1e-9 sent 60 % of ticks to a retry that ended at the same
+            residual and moved dq by at most 1.3e-10 rad (8000 recorded
+            ticks of track_circle). Primal residual, complementarity and
+            the limit check keep ``tolerance``.
         retry_eps: Tolerance of the retry [-].
         retry_max_iter: Iteration cap of the retry [-].
         margin: Limits are shrunk by this for the solver [-, scaled units].
@@ -595,6 +604,7 @@ class OsqpTuning:
     check_termination: int = 1
     scaling: int = 0
     adaptive_rho: bool = True
+    polish_dual_tolerance: float = 1e-7
     retry_eps: float = 1e-7
     retry_max_iter: int = 500
     margin: float = 1e-6
@@ -841,7 +851,9 @@ class IkSolver:
         self._z = np.zeros(n + 1)
         self._y = np.zeros(m + 1)
         self._fin_out = np.zeros(2 * n + 3)
-        self._fin = _Bound(self._f_finish, [self._z, self._y, buf, self._prep.args[1]],
+        # Compiled too: in CasADi's VM this check (36 rows) cost ~13 us a call.
+        fin_fun = compile_c(self._f_finish)[0] if codegen else self._f_finish
+        self._fin = _Bound(fin_fun, [self._z, self._y, buf, self._prep.args[1]],
                            [self._fin_out])
 
         self._task_rows = [int(r.error.numel()) for r in residuals]
@@ -936,14 +948,16 @@ class IkSolver:
     def _solve(self) -> tuple[int, int, bool]:
         s = self._solver
         tol = self.tuning.tolerance
+        dual_tol = self.tuning.polish_dual_tolerance
         s.solve()
         info = s.info
         code = int(info.status_val)
         iters = int(info.iter)
         viol, compl = self._check() if code == _SOLVED else (0.0, 0.0)
-        # An exact polish has zero residuals and complementarity; OSQP also
-        # reports success for a polish that merely lowered the residuals.
-        polished = (info.status_polish == 1 and info.dual_res <= tol
+        # An exact polish has zero residuals and complementarity (the dual one
+        # to the KKT solve's roundoff); OSQP also reports success for a polish
+        # that merely lowered the residuals.
+        polished = (info.status_polish == 1 and info.dual_res <= dual_tol
                     and info.prim_res <= tol and compl <= tol)
         if self.tuning.polishing and code == _SOLVED and not (polished and viol <= tol):
             # Polishing missed the active set: tighten and go on from here.
@@ -955,7 +969,7 @@ class IkSolver:
             code = int(info.status_val)
             iters += int(info.iter)
             viol, compl = self._check() if code == _SOLVED else (0.0, 0.0)
-            polished = (info.status_polish == 1 and info.dual_res <= tol
+            polished = (info.status_polish == 1 and info.dual_res <= dual_tol
                         and info.prim_res <= tol and compl <= tol)
         if code == _SOLVED_INACCURATE:
             bound = self.tuning.inaccurate_bound

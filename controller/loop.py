@@ -2,8 +2,17 @@
 
 One tick per control period. On the simulated plant the loop runs in lockstep
 as fast as it can (each ``write`` advances the plant one period); on hardware it
-runs at a fixed rate on a monotonic clock and counts overruns. The reported
-tick time is the controller's own work, plant physics (read/write) excluded.
+runs at a fixed rate on a monotonic clock and counts overruns.
+
+Each tick is split at the write. The latency-critical path, timed as the
+*tick* (``tick_s``, report ``timing.tick_us_*``), is read -> the feedback
+estimator (``EstimatorBank.update_feedback``) -> reference -> IK -> ruckig ->
+write. Right after the write, still every tick and on the same frame, the
+other estimators catch up (``EstimatorBank.update_others``), the raw sensors
+are recorded and the motion capture is scored. The *cycle* (``cycle_s``,
+``timing.cycle_us_*``) is all of that: the tick plus the side estimators,
+recording and scoring, i.e. the controller's whole work per tick. Neither
+includes plant physics (read/write) or telemetry (measured by its sink).
 
 Phases: a straight static window (``controller.calibration_s``) calibrates the
 multi-IMU estimators; then the payload is attached (sim) and, after
@@ -82,6 +91,8 @@ class LoopResult:
         smoothing_summary: The smoother's lag summary.
         peak_tip_speed: Largest truth tip speed [m/s].
         max_bend_rad: Per estimator, the largest theta seen per section [rad].
+        cycle_s: Whole controller work of every tick: the tick plus the side
+            estimators, recording and scoring (telemetry excluded) [s].
     """
 
     complete: bool
@@ -99,6 +110,17 @@ class LoopResult:
     smoothing_summary: dict[str, Any]
     peak_tip_speed: float
     max_bend_rad: dict[str, list[float]] = field(default_factory=dict)
+    cycle_s: Array = field(default_factory=lambda: np.zeros(0))
+
+    def cycle_block(self) -> dict[str, float]:
+        """``cycle_us_{median,p99,max}`` [us] of :attr:`cycle_s` (NaN if empty)."""
+        c = self.cycle_s * 1e6
+        if c.size == 0:
+            return {"cycle_us_median": math.nan, "cycle_us_p99": math.nan,
+                    "cycle_us_max": math.nan}
+        return {"cycle_us_median": round(float(np.median(c)), 4),
+                "cycle_us_p99": round(float(np.percentile(c, 99)), 4),
+                "cycle_us_max": round(float(c.max()), 4)}
 
 
 def build_ik(kin: Kinematics, cfg: IkConfig, dt: float, reference_kind: str) -> IkSolver:
@@ -162,7 +184,8 @@ class ControlLoop:
         self.sink = sink
         self.dt = 1.0 / exp.controller.rate_hz
         self.m = kin.motor_matrix
-        self.bank = EstimatorBank(self.desc, kin, exp.controller.rate_hz)
+        self.bank = EstimatorBank(self.desc, kin, exp.controller.rate_hz,
+                                  exp.controller.feedback)
         self.ik = build_ik(kin, exp.ik, self.dt,
                            "position" if reference.kind == "configuration" else reference.kind)
         self._cone = np.array([s.max_bend * math.cos(math.pi / exp.ik.cone_facets)
@@ -211,6 +234,8 @@ class ControlLoop:
         ctl = exp.controller
         n_ticks = int(round((self.t0 + duration) / self.dt))
         tick_s = np.zeros(n_ticks)
+        cycle_s = np.zeros(n_ticks)
+        clock = time.perf_counter
         overruns = 0
         complete = False
         reason = ""
@@ -227,9 +252,9 @@ class ControlLoop:
         try:
             for k in range(n_ticks):
                 frame = robot.read()
-                tc = time.perf_counter()
+                tc = clock()
                 t = (k + 1) * self.dt
-                bank.update(frame, collect_calibration=t <= calib_t)
+                bank.update_feedback(frame, collect_calibration=t <= calib_t)
                 if not bank.calibrated and t >= calib_t:
                     bank.calibrate()
                 self.t_ref = t_ref = t - self.t0
@@ -254,17 +279,22 @@ class ControlLoop:
                 alpha = (self.smoother.update(self.alpha_target, self.alpha_rate)
                          if self.smoother is not None else self.alpha_target)
                 cmd = MotorCommand(t, alpha.copy())
-                dt_tick = time.perf_counter() - tc
+                dt_tick = clock() - tc
                 tick_s[k] = dt_tick
                 applied = robot.write(cmd)
                 if applied.any_clamped:
                     self.limit_clamps += 1
 
-                # Off the timed section: recording, scoring, telemetry, payload schedule.
+                # Off the critical path, same frame: the other estimators,
+                # recording, scoring (together with the tick: the cycle).
+                ts = clock()
+                bank.update_others()
                 if self.recorder is not None:
                     self.recorder.frame(k, frame)
                 for gt in frame.truth:
                     ev.on_truth(gt, bank.q, bank.calibrated)
+                cycle_s[k] = dt_tick + (clock() - ts)
+                # Not controller work: telemetry, the payload schedule, progress.
                 if self.sink is not None:
                     self.sink(self, frame, applied, dt_tick)
                 if bank.calibrated and not payload_applied:
@@ -318,6 +348,7 @@ class ControlLoop:
             smoothing_summary=self.smoother.lag_summary() if self.smoother is not None else {},
             peak_tip_speed=ev.peak_tip_speed,
             max_bend_rad=ev.max_bend,
+            cycle_s=cycle_s[:done],
         )
 
     def _configuration_step(self, ref: Any) -> None:

@@ -48,7 +48,7 @@ import numpy as np
 import ruckig
 from numpy.typing import ArrayLike, NDArray
 
-from estimation.compiled import FastFunction
+from estimation.compiled import FastFunction, compile_native
 from hardware.description import RobotDescription
 from hardware.errors import ConfigError, SolverError
 
@@ -157,8 +157,9 @@ class MotorSmoother:
         inp.max_jerk = self.max_jerk.tolist()
         inp.synchronization = ruckig.Synchronization.No
 
-        self._pre = FastFunction(self._build_pre())
-        self._post = FastFunction(self._build_post())
+        # Compiled C (cached): in CasADi's VM these cost ~11 and ~4 us a tick.
+        self._pre = FastFunction(compile_native(self._build_pre())[0])
+        self._post = FastFunction(compile_native(self._build_post())[0])
         self.position = self._post.args[2]  # the setpoint is the post input itself
         self.ticks = 0
         self.t = 0.0

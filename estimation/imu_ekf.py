@@ -138,6 +138,25 @@ def native(fun: ca.Function) -> tuple[ca.Function, bool]:
     return f, backend == "c"
 
 
+def input_status(u: ca.SX, gyr_sat: float, acc_sat: float) -> ca.SX:
+    """A filter's input check as an expression: 0 valid, 1 NaN/inf, 2 clipped, 3 bad dt.
+
+    Args:
+        u: (gyro (3) [rad/s], acc (3) [m/s^2], dt [s]).
+        gyr_sat: Gyro magnitude per axis treated as clipped [rad/s] (inf allowed).
+        acc_sat: Accelerometer magnitude per axis treated as clipped [m/s^2].
+    """
+    mag = ca.fabs(u[0:6])
+    # NaN compares false, so "finite" is "|v| < inf" on every component.
+    finite = ca.SX(1)
+    within = ca.SX(1)
+    for i in range(6):
+        finite = ca.logic_and(finite, mag[i] < math.inf)
+        within = ca.logic_and(within, mag[i] < (gyr_sat if i < 3 else acc_sat))
+    dt_ok = ca.logic_and(u[6] > 0.0, u[6] < math.inf)
+    return ca.if_else(finite, ca.if_else(within, ca.if_else(dt_ok, 0.0, 3.0), 2.0), 1.0)
+
+
 # --------------------------------------------------------------------------- base class
 
 
@@ -162,6 +181,7 @@ class _StreamingFilter:
                 raise ConfigError(type(self).__name__, name, v, "a number > 0 (inf allowed)")
         cache = type(self)._cache
         key = (key, float(gyr_saturation), float(acc_saturation))
+        self._saturation = (float(gyr_saturation), float(acc_saturation))
         if key not in cache:
             cache[key] = native(self._build(float(gyr_saturation), float(acc_saturation)))
         fun, native_code = cache[key]
@@ -203,18 +223,59 @@ class _StreamingFilter:
     def _build(self, gyr_sat: float, acc_sat: float) -> ca.Function:
         x = ca.SX.sym("x", self._NX)
         u = ca.SX.sym("u", 7)
-        xn, q = self._step(x, u)
-        mag = ca.fabs(u[0:6])
-        # NaN compares false, so "finite" is "|v| < inf" on every component.
-        finite = ca.SX(1)
-        within = ca.SX(1)
-        for i in range(6):
-            finite = ca.logic_and(finite, mag[i] < math.inf)
-            within = ca.logic_and(within, mag[i] < (gyr_sat if i < 3 else acc_sat))
-        dt_ok = ca.logic_and(u[6] > 0.0, u[6] < math.inf)
-        status = ca.if_else(finite, ca.if_else(within, ca.if_else(dt_ok, 0.0, 3.0), 2.0), 1.0)
+        xn, q, status = self.symbolic_step(x, u)
         name = type(self).__name__.lower() + "_step"
-        return ca.Function(name, [x, u], [ca.densify(xn), ca.densify(q), status])
+        return ca.Function(name, [x, u], [xn, q, status])
+
+    def symbolic_step(self, x: ca.SX, u: ca.SX) -> tuple[ca.SX, ca.SX, ca.SX]:
+        """The streaming step as CasADi expressions, for composing larger functions.
+
+        Args:
+            x: State (the filter's state size).
+            u: Input (gyro (3) [rad/s], acc (3) [m/s^2], dt [s]).
+
+        Returns:
+            (next state, orientation, status): dense expressions; the status
+            is that of :meth:`update` (0 valid, 1 NaN/inf, 2 clipped, 3 bad dt).
+        """
+        xn, q = self._step(x, u)
+        status = input_status(u, *self._saturation)
+        return ca.densify(xn), ca.densify(q), status
+
+    @property
+    def saturation(self) -> tuple[float, float]:
+        """The input check's limits: (gyro [rad/s], acc [m/s^2]) per axis."""
+        return self._saturation
+
+    @property
+    def state_size(self) -> int:
+        """Length of the flat state vector [-]."""
+        return int(self._NX)
+
+    def bind_state(self, x: Array, q: Array) -> None:
+        """Keep the state and orientation in caller-owned arrays (views), values kept.
+
+        Lets a caller that steps several filters in one compiled call (see
+        :meth:`symbolic_step`) commit all their states with one copy.
+
+        Args:
+            x: (state_size,) float64 array, contiguous.
+            q: (4,) float64 array, contiguous.
+        """
+        if x.shape != (self._NX,) or q.shape != (4,) or not (
+                x.flags.c_contiguous and q.flags.c_contiguous):
+            raise ConfigError(type(self).__name__, "bind_state", (x.shape, q.shape),
+                              f"contiguous arrays of shapes ({self._NX},) and (4,)")
+        x[:] = self._x
+        q[:] = self._q
+        self._fn._buf.set_arg(0, memoryview(x))  # type: ignore[call-arg,arg-type]
+        self._fn.args[0] = x
+        self._x = x
+        self._q = q
+
+    def commit(self) -> None:
+        """Count one sample whose state was written through :meth:`bind_state`'s arrays."""
+        self.samples += 1
 
     @property
     def quat(self) -> Array:

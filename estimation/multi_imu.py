@@ -13,7 +13,7 @@ the robot base), so that every disk frame reads identity there. Afterwards
 rotation is exp([w]x) with w = (-u_y, u_x, 0), whose z axis is exactly
 (sin theta cos phi, sin theta sin phi, cos theta), so u = theta (cos phi, sin phi).
 
-The per-tick maths is one compiled CasADi function.
+The per-tick maths is one compiled CasADi function (generated C, cached).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from estimation.compiled import FastFunction
+from estimation.compiled import FastFunction, compile_native
 from hardware.errors import TdcrError
 
 Array = NDArray[np.float64]
@@ -65,6 +65,33 @@ def tilt_between(a: Array, b: Array) -> Array:
     return np.eye(3) + k + k @ k / (1 + c)
 
 
+def shape_expression(quats: ca.SX, g: ca.SX, d: ca.SX) -> ca.SX:
+    """The bending vectors as a CasADi expression (the module docstring's maths).
+
+    Args:
+        quats: (4, n) IMU orientations (w, x, y, z), IMU to each filter's world.
+        g: (3, 3n) the G_i side by side (filter world -> base).
+        d: (3, 3n) the D_i side by side (disk -> IMU).
+
+    Returns:
+        q (2n,) [rad].
+    """
+    n = quats.shape[1]
+    prev = ca.SX.eye(3)
+    out = []
+    for i in range(n):
+        r_i = g[:, 3 * i : 3 * i + 3] @ _quat_to_rot_sx(quats[:, i]) @ d[:, 3 * i : 3 * i + 3]
+        rel = prev.T @ r_i
+        zx, zy, zz = rel[0, 2], rel[1, 2], rel[2, 2]
+        rxy = ca.sqrt(zx * zx + zy * zy)
+        theta = ca.atan2(rxy, zz)
+        # u = theta * (zx, zy) / |z_xy|, with theta/|z_xy| -> 1 as the section straightens.
+        scale = ca.if_else(rxy > 1e-9, theta / ca.fmax(rxy, 1e-9), 1.0)
+        out += [scale * zx, scale * zy]
+        prev = r_i
+    return ca.vertcat(*out)
+
+
 class MultiImuShape:
     """Bending vectors from the orientations of the section end-disk IMUs.
 
@@ -84,26 +111,23 @@ class MultiImuShape:
         self.calibrated = False
         self.mount = np.tile(np.eye(3), (n_sections, 1, 1))  # D_i: disk -> IMU
         self.world_to_base = np.tile(np.eye(3), (n_sections, 1, 1))  # G_i
-        self._fast = FastFunction(self._build(n_sections))
+        # Compiled C (cached; CasADi's VM if no compiler): ~10 us a call in the VM.
+        self._fast = FastFunction(compile_native(self._build(n_sections))[0])
 
     @staticmethod
     def _build(n: int) -> ca.Function:
         quats = ca.SX.sym("quats", 4, n)
         g = ca.SX.sym("G", 3, 3 * n)
         d = ca.SX.sym("D", 3, 3 * n)
-        prev = ca.SX.eye(3)
-        out = []
-        for i in range(n):
-            r_i = g[:, 3 * i : 3 * i + 3] @ _quat_to_rot_sx(quats[:, i]) @ d[:, 3 * i : 3 * i + 3]
-            rel = prev.T @ r_i
-            zx, zy, zz = rel[0, 2], rel[1, 2], rel[2, 2]
-            rxy = ca.sqrt(zx * zx + zy * zy)
-            theta = ca.atan2(rxy, zz)
-            # u = theta * (zx, zy) / |z_xy|, with theta/|z_xy| -> 1 as the section straightens.
-            scale = ca.if_else(rxy > 1e-9, theta / ca.fmax(rxy, 1e-9), 1.0)
-            out += [scale * zx, scale * zy]
-            prev = r_i
-        return ca.Function("multi_imu", [quats, g, d], [ca.vertcat(*out)])
+        return ca.Function("multi_imu", [quats, g, d], [shape_expression(quats, g, d)])
+
+    @property
+    def calibration_buffers(self) -> tuple[Array, Array]:
+        """The calibrated G and D as the compiled step reads them.
+
+        Each is (3, 3n), column-major, flat (views, rewritten by :meth:`calibrate`).
+        """
+        return self._fast.args[1], self._fast.args[2]
 
     def calibrate(self, quats: Array, mean_acc: Array) -> None:
         """Calibrate from a straight static pose.

@@ -6,9 +6,13 @@ stretch, friction, slack and payload sag: the baseline every IMU method beats.
 
 from __future__ import annotations
 
+import math
+
+import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
+from estimation.compiled import FastFunction, compile_native
 from hardware.errors import TdcrError
 
 Array = NDArray[np.float64]
@@ -37,14 +41,30 @@ class TendonEstimator:
         self._pinv = np.linalg.pinv(m)
         self.q = np.zeros(m.shape[1])
         self.rejected = 0
+        # q = M^+ alpha and a finiteness flag in one compiled call (numpy's
+        # isfinite + dot on six entries cost several microseconds a tick).
+        alpha = ca.SX.sym("alpha", m.shape[0])
+        q = ca.DM(self._pinv) @ alpha
+        # NaN compares false, so "finite" is "|a| < inf" on every entry.
+        finite = ca.SX(1)
+        for i in range(m.shape[0]):
+            finite = ca.logic_and(finite, ca.fabs(alpha[i]) < math.inf)
+        flag = ca.if_else(finite, 0.0, 1.0)
+        self._fast = FastFunction(compile_native(
+            ca.Function("tendon_estimate", [alpha], [ca.vertcat(q, flag)]))[0])
+        self._alpha = self._fast.args[0]
+        self._out = self._fast.res[0]
+        self._nq = m.shape[1]
 
     def update(self, motor_angles: Array) -> Array:
         """Streaming form: one encoder reading [rad] -> q [rad] (a view; copy to keep)."""
-        a = np.asarray(motor_angles, float)
-        if not np.all(np.isfinite(a)):
+        self._alpha[:] = motor_angles
+        self._fast._eval()
+        out = self._out
+        if out[-1] != 0.0:
             self.rejected += 1
             return self.q
-        np.dot(self._pinv, a, out=self.q)
+        self.q[:] = out[: self._nq]
         return self.q
 
     def batch(self, motor_angles: Array) -> Array:

@@ -86,3 +86,22 @@ def test_tendon_estimator_inverts_the_motor_map(n, tendons, act):
 def test_tendon_estimator_refuses_rank_deficient_map():
     with pytest.raises(TdcrError, match="rank"):
         TendonEstimator(np.ones((4, 4)))
+
+
+def test_tendon_estimator_rejects_any_nonfinite_entry_and_keeps_large_finite_ones():
+    d = make_robot(3, 4, "push_pull")
+    mm = motor_matrix(d)
+    est = TendonEstimator(mm)
+    q0 = random_q(d, np.random.default_rng(1))
+    est.update(mm @ q0)
+    for bad in (math.inf, -math.inf, math.nan):
+        for j in range(mm.shape[0]):
+            a = mm @ q0
+            a[j] = bad
+            est.update(a)
+            np.testing.assert_allclose(est.q, q0, atol=1e-12)
+    assert est.rejected == 3 * mm.shape[0]
+    big = np.full(mm.shape[0], 1e300)  # finite, even though sums of them overflow
+    est.update(big)
+    assert est.rejected == 3 * mm.shape[0]
+    np.testing.assert_allclose(est.q, np.linalg.pinv(mm) @ big, rtol=1e-12)
