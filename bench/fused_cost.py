@@ -42,9 +42,11 @@ def samples(kin: Kinematics, steps: int, seed: int = 0):
     w = 2 * np.pi * f
     q = a * np.sin(w * t[:, None])
     x = np.c_[q, a * w * np.cos(w * t[:, None]), -a * w * w * np.sin(w * t[:, None]),
-              np.full((steps, 3 * n), 1e-3)]
+              np.full((steps, 3 * n), 1e-3), np.zeros((steps, 3 * n))]
     d = np.hstack([np.eye(3)] * n)
-    h = np.asarray(fused.measurement_model(kin).map(steps)(x.T, d, desc.gravity_in_base)[0])
+    g = np.asarray(desc.gravity_in_base, float)
+    f0 = np.tile(-g[:, None], (1, n))  # straight-pose reading of level IMUs
+    h = np.asarray(fused.measurement_model(kin).map(steps)(x.T, d, f0, g)[0])
     y = h.T.reshape(steps, n, 6)
     gyro = y[:, :, :3] + rng.normal(0, 3e-3, (steps, n, 3))
     acc = y[:, :, 3:] + rng.normal(0, 0.1, (steps, n, 3))

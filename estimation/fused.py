@@ -4,44 +4,62 @@ The seed paper runs one orientation filter per IMU and differences adjacent
 orientations; each filter's yaw drifts with its gyro bias and nothing ties the
 IMUs together. Here a single extended Kalman filter estimates
 
-    x = (q (2n), q_dot (2n), q_ddot (2n), b (3n))
+    x = (q (2n), q_dot (2n), q_ddot (2n), b (3n), eps (3n))
 
-with q the PCC bending vectors and b_i the gyro bias of IMU i (IMU frame), so
-every measurement passes through the no-torsion PCC kinematics: a yaw drift
-that would twist a section is simply not in the model.
+with q the PCC bending vectors, b_i the gyro bias of IMU i (IMU frame) and
+eps_i a small correction of its mounting, so every measurement passes through
+the no-torsion PCC kinematics: a yaw drift that would twist a section is
+simply not in the model.
 
 Process model: constant acceleration driven by white jerk of density
-``sigma_jerk`` per q entry (its exact discretisation), biases a random walk of
-density ``sigma_bias_walk``::
+``sigma_jerk`` per q entry (its exact discretisation), biases and mounting
+corrections random walks of density ``sigma_bias_walk``, ``sigma_mount_walk``::
 
-    q' = q + dt q_dot + dt^2/2 q_ddot,   q_dot' = q_dot + dt q_ddot,   b' = b
+    q' = q + dt q_dot + dt^2/2 q_ddot,   q_dot' = q_dot + dt q_ddot,   b' = b,  eps' = eps
 
-Measurements of IMU i on end disk i (D_i the calibrated disk -> IMU mounting
-rotation, R_i(q) the disk's rotation, p_i(q) its position, both in the base)::
+Measurements of IMU i on end disk i (C_i = D_i E(eps_i) the disk -> IMU
+mounting, D_i the calibrated tilt, R_i(q) the disk's rotation, p_i(q) its
+position, both in the base, f0_i the calibration window's mean reading)::
 
-    gyro_i = D_i R_i^T J_i(q) q_dot + b_i                          sigma_gyro
-    acc_i  = D_i R_i^T (a_i(q, q_dot, q_ddot) - g_base)            sigma_acc, robust
+    gyro_i = C_i R_i^T J_i(q) q_dot + b_i                                  sigma_gyro
+    acc_i  = C_i R_i^T (a_i(q, q_dot, q_ddot) - g_base) + f0_i + C_i g_base  sigma_acc, robust
 
 with a_i = d^2 p_i / dt^2 the disk's acceleration (see
-:func:`measurement_model`). Accelerometer samples disturbed by what the model
-leaves out (knocks, vibration, the IMU's lever arm) are down-weighted: the
-block's noise is scaled by max(1, d / huber_k), d its Mahalanobis distance
-(a Huber weight), times 1 + ((|acc| - |acc_pred|) / sigma_acc_norm)^2, a
-tilt-independent check that works while P is still large.
+:func:`measurement_model`). The mounting correction matters on the plant: a
+static window cannot see an IMU's yaw about its disk normal, and it takes the
+accelerometer's offset for tilt; about 1 deg of each turns into 10-20 mrad of
+q error once the disks tilt (measured on ``track_circle``: tip RMSE 3.6 mm
+without eps, 0.7-0.9 mm with it). The motion makes them observable: the gyros
+tie the change of each disk's orientation to q_dot. Held still, a bend and a
+mounting tilt look alike to the accelerometers.
+
+Accelerometer samples disturbed by what the model leaves out (knocks,
+vibration, the IMU's lever arm) are down-weighted: the block's noise is scaled
+by max(1, d / huber_k), d its Mahalanobis distance (a Huber weight), times
+1 + ((|acc| - |acc_pred|) / sigma_acc_norm)^2, a tilt-independent check that
+works while P is still large.
 
 The tendon model q = M^+ (alpha - alpha_0) is a weak prior on q, one entry per
-update in turn. Its weight (``sigma_tendon_prior`` = 0.3 rad per update at
-1 kHz) is a few thousand times weaker than the accelerometers wherever they
-see q ((sigma_acc / g)^2 / sigma^2, about 1e-3), so a payload that makes the
-tendon model wrong moves the estimate by about 0.1 % of that error; in the
-directions the accelerometers cannot see (bending about the vertical axis of a
-horizontal disk, e.g. every section of a horizontally mounted robot held
-straight) it is the only absolute information, and it holds q and, through q,
-the gyro biases.
+update in turn (``sigma_tendon_prior`` = 0.3 rad per update at 1 kHz, a few
+thousand times weaker than the accelerometers wherever they see q). It is the
+only absolute information in the directions the IMUs cannot see: the
+azimuth of the whole robot about the vertical (with the mounting yaws
+estimated, rotating every bend and every yaw together changes no reading),
+and bending about the vertical axis of a horizontal disk. Held still, where a
+bend and a mounting tilt look alike, it also takes part of the weight of the
+accelerometers. That is a weakness of the eps states: on synthetic data a
+0.2 rad error of the tendon model moves the estimate by about 13 % of it
+(static) to 31 % (moving), against 0.1 % without eps (``test_fused``, marked
+xfail). On the plant's payload sweep the 480 g stage reads 8.4 mm (4.9 mm
+without eps).
 
 Start-up (:meth:`FusedEstimator.calibrate`): a straight static window gives
-each mounting tilt D_i (the yaw about the disk normal is not observable
-statically: nominal 0), the initial biases (mean gyro) and alpha_0.
+each mounting tilt D_i, the readings f0_i, the initial biases (mean gyro) and
+alpha_0; eps starts at 0 with ``sigma_mount0``.
+
+The defaults are tuned for tip accuracy and are overconfident on the plant
+(NEES about 300 for q's 6 dof, ``test_fused_sim``); sigma_acc = 1.0,
+sigma_gyro = 0.03, sigma_bias_walk = 1e-4 make the covariance consistent there.
 
 One update (predict; the gyro, then the accelerometer block of every usable
 IMU; the prior; each a symmetric block update of the upper triangle of P,
@@ -108,6 +126,11 @@ class FusedParams:
         sigma_qdot0: Initial standard deviation of q_dot [rad/s].
         sigma_qddot0: Initial standard deviation of q_ddot [rad/s^2].
         sigma_bias0: Initial standard deviation of each bias axis [rad/s].
+        sigma_mount0: Initial standard deviation of each axis of each IMU's
+            mounting correction eps_i [rad] (about 1 deg mountings and 20 mg
+            accelerometer offsets: 0.03).
+        sigma_mount_walk: Random-walk density of the mounting corrections
+            [rad/sqrt(s)].
         gyro_saturation: Gyro full scale; a component at or beyond it is
             rejected [rad/s].
         acc_saturation: Accelerometer full scale, likewise [m/s^2].
@@ -124,6 +147,8 @@ class FusedParams:
     sigma_qdot0: float = 0.01
     sigma_qddot0: float = 0.1
     sigma_bias0: float = 2.0e-3
+    sigma_mount0: float = 0.03
+    sigma_mount_walk: float = 1.0e-6
     gyro_saturation: float = 34.9
     acc_saturation: float = 156.9
 
@@ -131,14 +156,16 @@ class FusedParams:
         "sigma_gyro": (1e-9, 10.0),
         "sigma_acc": (1e-9, 100.0),
         "sigma_jerk": (1e-9, 1e6),
+        "sigma_qddot0": (1e-9, 1e4),
         "sigma_bias_walk": (0.0, 1.0),
         "sigma_tendon_prior": (1e-6, 1e6),
         "huber_k": (0.5, 1e6),
         "sigma_acc_norm": (1e-6, 1e6),
         "sigma_q0": (1e-9, 10.0),
         "sigma_qdot0": (1e-9, 100.0),
-        "sigma_qddot0": (1e-9, 1e4),
         "sigma_bias0": (1e-12, 10.0),
+        "sigma_mount0": (1e-9, 1.0),
+        "sigma_mount_walk": (0.0, 1.0),
         "gyro_saturation": (1e-3, math.inf),
         "acc_saturation": (1e-3, math.inf),
     }
@@ -309,29 +336,40 @@ def measurement_model(kin: Kinematics) -> ca.Function:
     with J_r(w) = I - c [w]x + e [w]x^2 the right Jacobian of the exponential
     map, omega_0 = 0 and gamma_0 = -g_base. The disk's acceleration in the
     base frame, a_i = d/dq (J_p q_dot) q_dot + J_p q_ddot (forward-mode
-    derivatives of its position p_i(q)), adds R_i^T a_i to the specific force.
-    H holds that term's derivatives in q_dot and q_ddot but not in q: they are
-    |a_i| / g (about 1 %) of the gravity term's, and would double the cost.
-    The IMU's offset from the disk centre is ignored.
+    derivatives of its position p_i(q)), adds R_i^T a_i to the specific
+    force. H holds that term's derivatives in q_dot, q_ddot and eps but not
+    in q: they are |a_i| / g (about 1 %) of the gravity term's, and would
+    double the cost. The IMU's offset from the disk centre is ignored.
+
+    The mounting of IMU i is C_i = D_i E(eps_i), D_i the calibrated tilt and
+    E(eps) = I + [eps]x + [eps]x^2 / 2 a small correction estimated online:
+    its yaw about the disk normal (which a static window cannot see) and the
+    tilt that the accelerometer bias made the calibration take. The
+    accelerometer model keeps the calibration window's reading f0_i exactly
+    (the bias that the correction moves out of the tilt)::
+
+        gyro_i = C_i omega_i + b_i,   acc_i = C_i (gamma_i g + R_i^T a_i) + f0_i - C_i gamma_0 g
 
     Args:
         kin: The kinematics.
 
     Returns:
-        ``h(x (9n), D (3 x 3n), g_base (3)) -> (h (6n), H (6n x 9n))`` with,
-        per IMU i,
-        rows 6i..6i+2 the gyro [rad/s] and 6i+3..6i+5 the accelerometer
-        (specific force) [m/s^2], both in the IMU frame.
+        ``h(x (12n), D (3 x 3n), f0 (3 x n), g_base (3)) -> (h (6n), H (6n x 12n))``
+        with, per IMU i, rows 6i..6i+2 the gyro [rad/s] and 6i+3..6i+5 the
+        accelerometer (specific force) [m/s^2], both in the IMU frame.
     """
     desc = kin.desc
     n = desc.n_sections
     nq = 2 * n
-    x = ca.SX.sym("x", 9 * n)
+    x = ca.SX.sym("x", 12 * n)
     mount = ca.SX.sym("D", 3, 3 * n)
+    f0 = ca.SX.sym("f0", 3, n)
     g_base = ca.SX.sym("g", 3)
-    q, qd, qdd, b = x[:nq], x[nq : 2 * nq], x[2 * nq : 3 * nq], x[3 * nq :]
+    q, qd, qdd = x[:nq], x[nq : 2 * nq], x[2 * nq : 3 * nq]
+    b, eps = x[3 * nq : 3 * nq + 3 * n], x[3 * nq + 3 * n :]
     omega = ca.SX.zeros(3)
-    gamma: Any = -g_base
+    gamma0: Any = -g_base
+    gamma = gamma0
     rot = ca.SX.eye(3)
     pos = ca.SX.zeros(3)
     h_static, h_motion = [], []
@@ -348,14 +386,15 @@ def measurement_model(kin: Kinematics) -> ca.Function:
         rot = rot @ r_rel
         vel = ca.jtimes(pos, q, qd)
         acc = ca.jtimes(vel, q, qd) + ca.jtimes(pos, q, qdd)
-        d_i = mount[:, 3 * i : 3 * i + 3]
-        h_static += [d_i @ omega + b[3 * i : 3 * i + 3], d_i @ gamma]
-        h_motion += [ca.SX.zeros(3), d_i @ (rot.T @ acc)]
+        ke = _skew(eps[3 * i : 3 * i + 3])
+        c_i = mount[:, 3 * i : 3 * i + 3] @ (ca.SX.eye(3) + ke + 0.5 * (ke @ ke))
+        h_static += [c_i @ omega + b[3 * i : 3 * i + 3], c_i @ (gamma - gamma0) + f0[:, i]]
+        h_motion += [ca.SX.zeros(3), c_i @ (rot.T @ acc)]
     hs = ca.vertcat(*h_static)
     hm = ca.vertcat(*h_motion)
     jac = ca.jacobian(hs, x) + ca.horzcat(ca.SX(6 * n, nq), ca.jacobian(hm, x[nq:]))
-    return ca.Function("fused_h", [x, mount, g_base], [hs + hm, jac], ["x", "D", "g"],
-                       ["h", "H"], {"cse": True})
+    return ca.Function("fused_h", [x, mount, f0, g_base], [hs + hm, jac],
+                       ["x", "D", "f0", "g"], ["h", "H"], {"cse": True})
 
 
 def _sym_p(p_vec: ca.SX, nx: int) -> list[list[Any]]:
@@ -374,18 +413,22 @@ def _triu_of(p: list[list[Any]]) -> ca.SX:
 
 #: Order of the runtime parameter vector of the compiled update.
 _THETA = ("sigma_gyro", "sigma_acc", "sigma_jerk", "sigma_bias_walk", "sigma_tendon_prior",
-          "huber_k", "sigma_acc_norm", "gyro_saturation", "acc_saturation")
+          "huber_k", "sigma_acc_norm", "gyro_saturation", "acc_saturation", "sigma_mount_walk")
 
 
 def _predict_fn(nq: int, nx: int) -> ca.Function:
-    """(x, P, dt, sigma_jerk, sigma_bias_walk) -> constant-acceleration prediction."""
+    """Constant-acceleration prediction.
+
+    (x, P, dt, sigma_jerk, sigma_bias_walk, sigma_mount_walk) -> (x', P').
+    """
     x = ca.SX.sym("x", nx)
     p_vec = ca.SX.sym("P", nx * (nx + 1) // 2)
     dt = ca.SX.sym("dt")
     s_jerk = ca.SX.sym("sigma_jerk")
     s_walk = ca.SX.sym("sigma_bias_walk")
+    s_mount = ca.SX.sym("sigma_mount_walk")
     p = _sym_p(p_vec, nx)
-    # F = exp(dt A) for the chain q <- q_dot <- q_ddot, biases constant.
+    # F = exp(dt A) for the chain q <- q_dot <- q_ddot, biases and mountings constant.
     f_rows: list[dict[int, Any]] = []
     for i in range(nx):
         if i < nq:
@@ -400,7 +443,7 @@ def _predict_fn(nq: int, nx: int) -> ca.Function:
     for i in range(nx):
         for j in range(i, nx):
             pp[i][j] = pp[j][i] = sum(f * fp[i][k] for k, f in f_rows[j].items())
-    # White jerk per q entry (the exact discretisation); bias random walk.
+    # White jerk per q entry (the exact discretisation); random walks.
     qj = s_jerk**2
     blk = [[dt**5 / 20.0, dt**4 / 8.0, dt**3 / 6.0],
            [dt**4 / 8.0, dt**3 / 3.0, dt**2 / 2.0],
@@ -410,10 +453,11 @@ def _predict_fn(nq: int, nx: int) -> ca.Function:
             for c in range(a, 3):
                 ia, ic = i + a * nq, i + c * nq
                 pp[ia][ic] = pp[ic][ia] = pp[ia][ic] + qj * blk[a][c]
+    n_b = 3 * nq // 2
     for i in range(3 * nq, nx):
-        pp[i][i] = pp[i][i] + s_walk**2 * dt
+        pp[i][i] = pp[i][i] + (s_walk if i < 3 * nq + n_b else s_mount) ** 2 * dt
     x_pred = [sum(f * x[k] for k, f in f_rows[i].items()) for i in range(nx)]
-    return ca.Function("fused_predict", [x, p_vec, dt, s_jerk, s_walk],
+    return ca.Function("fused_predict", [x, p_vec, dt, s_jerk, s_walk, s_mount],
                        [ca.vertcat(*x_pred), _triu_of(pp)], {"cse": True})
 
 
@@ -520,18 +564,19 @@ def build_step(kin: Kinematics) -> ca.Function:
         kin: The kinematics.
 
     Returns:
-        ``step(x, P_triu, y, valid, dt, alpha, D, alpha0, k_prior, theta, g) ->
+        ``step(x, P_triu, y, valid, dt, alpha, D, alpha0, k_prior, theta, g, f0) ->
         (x', P_triu', diag)`` with y (6 x n) each IMU's (gyro [rad/s], acc
         [m/s^2]), valid (n) the caller's flags, dt [s], alpha and alpha0 the
         motor angles and their straight-pose values [rad], D the mountings
         (3 x 3n), k_prior the q entry the prior updates, theta the parameters
-        in the order of ``_THETA``, g gravity in the base frame [m/s^2]. diag
+        in the order of ``_THETA``, g gravity in the base frame [m/s^2], f0
+        (3 x n) each IMU's mean specific force in the calibration window. diag
         holds (rejected samples, used samples, alpha usable, accelerometer
         noise inflation per IMU).
     """
     desc = kin.desc
     n = desc.n_sections
-    nq, nx = 2 * n, 9 * n
+    nq, nx = 2 * n, 12 * n
     ntri = nx * (nx + 1) // 2
     x_in = ca.MX.sym("x", nx)
     p_in = ca.MX.sym("P", ntri)
@@ -544,15 +589,16 @@ def build_step(kin: Kinematics) -> ca.Function:
     k_prior = ca.MX.sym("k_prior")
     theta = ca.MX.sym("theta", len(_THETA))
     g_base = ca.MX.sym("g", 3)
+    f0 = ca.MX.sym("f0", 3, n)
     th = {name: theta[i] for i, name in enumerate(_THETA)}
 
     screen = _inputs_fn(desc, np.asarray(np.linalg.pinv(kin.motor_matrix), float))
     y, ok, q_t, a_ok, n_used, n_rej = screen(y_in, valid, alpha, alpha0, th["gyro_saturation"],
                                             th["acc_saturation"])
     x_pred, p_pred = _predict_fn(nq, nx)(x_in, p_in, dt, th["sigma_jerk"],
-                                         th["sigma_bias_walk"])
+                                         th["sigma_bias_walk"], th["sigma_mount_walk"])
     model = measurement_model(kin)
-    h, jac = model(x_pred, mount, g_base)
+    h, jac = model(x_pred, mount, f0, g_base)
     h_sp = model.sparsity_out(1)
     x, p = x_pred, p_pred
     for i in range(n):
@@ -573,9 +619,9 @@ def build_step(kin: Kinematics) -> ca.Function:
     diag = ca.vertcat(n_rej, n_used, a_ok, *infl)
     return ca.Function(
         "fused_step",
-        [x_in, p_in, y_in, valid, dt, alpha, mount, alpha0, k_prior, theta, g_base],
+        [x_in, p_in, y_in, valid, dt, alpha, mount, alpha0, k_prior, theta, g_base, f0],
         [x_out, p_out, diag],
-        ["x", "P", "y", "valid", "dt", "alpha", "D", "alpha0", "k_prior", "theta", "g"],
+        ["x", "P", "y", "valid", "dt", "alpha", "D", "alpha0", "k_prior", "theta", "g", "f0"],
         ["x_next", "P_next", "diag"],
     )
 
@@ -598,6 +644,11 @@ def cache_dir() -> Path:
     return compiled_cache_dir()
 
 
+#: This module's source as imported: a process that imported an older version
+#: must not file the update it builds under the newer source's name.
+_SOURCE = Path(__file__).read_bytes()
+
+
 def _step_key(kin: Kinematics) -> str:
     """Hash of everything the compiled update depends on."""
     h = hashlib.sha256()
@@ -605,7 +656,7 @@ def _step_key(kin: Kinematics) -> str:
     h.update(np.ascontiguousarray(kin.motor_matrix).tobytes())
     h.update(str(ca.CasadiMeta.version()).encode())
     h.update(" ".join(CFLAGS).encode())
-    h.update(Path(__file__).read_bytes())
+    h.update(_SOURCE)
     return h.hexdigest()[:20]
 
 
@@ -749,7 +800,7 @@ class FusedEstimator:
         n = desc.n_sections
         self.n = n
         self.n_q = 2 * n
-        self.n_x = 9 * n
+        self.n_x = 12 * n
         fun, self.backend = load_step(kin, backend)
         self._fn = FastFunction(fun)
         a, r = self._fn.args, self._fn.res
@@ -758,6 +809,7 @@ class FusedEstimator:
         self._k_prior = a[8]
         a[9][:] = [getattr(self.params, name) for name in _THETA]
         a[10][:] = desc.gravity_in_base
+        self._f0 = a[11]
         self._x_next, self._p_next, self._diag = r[0], r[1], r[2]
         self._y_rows = self._y.reshape(n, 6)  # (6, n) column-major = (n, 6) row-major
         self._eval = self._fn._eval
@@ -783,16 +835,29 @@ class FusedEstimator:
     @property
     def bias(self) -> Array:
         """Gyro bias per IMU (n, 3) [rad/s] (a view into the state)."""
-        return self._x[3 * self.n_q :].reshape(self.n, 3)
+        return self._x[3 * self.n_q : 3 * self.n_q + 3 * self.n].reshape(self.n, 3)
+
+    @property
+    def mount_correction(self) -> Array:
+        """Mounting correction eps_i of each IMU (n, 3) [rad] (a view into the state)."""
+        return self._x[3 * self.n_q + 3 * self.n :].reshape(self.n, 3)
+
+    def mounting(self) -> Array:
+        """Current disk -> IMU mountings C_i = D_i E(eps_i) (n, 3, 3) (a new array)."""
+        out = np.empty((self.n, 3, 3))
+        for i, e in enumerate(self.mount_correction):
+            k = np.array([[0.0, -e[2], e[1]], [e[2], 0.0, -e[0]], [-e[1], e[0], 0.0]])
+            out[i] = self.mount[i] @ (np.eye(3) + k + 0.5 * k @ k)
+        return out
 
     @property
     def state(self) -> Array:
-        """The whole state (q, q_dot, q_ddot, b) (9n,) (a view)."""
+        """The whole state (q, q_dot, q_ddot, b, eps) (12n,) (a view)."""
         return self._x
 
     @property
     def covariance(self) -> Array:
-        """Full state covariance (9n, 9n) of (q, q_dot, q_ddot, b) (a new array)."""
+        """Full state covariance (10n, 10n) of the state (a new array)."""
         p = np.zeros((self.n_x, self.n_x))
         p[self._iu, self._ju] = self._p
         p[self._ju, self._iu] = self._p
@@ -844,16 +909,18 @@ class FusedEstimator:
                 )
             self.mount[i] = tilt_between(self._up, acc[i])
         self._mount[:] = np.hstack(list(self.mount)).ravel(order="F")
+        self._f0[:] = acc.ravel()  # (3, n) column-major = (n, 3) row-major
         self.alpha0[:] = alp
         self._alpha0[:] = alp
         x0 = np.zeros(self.n_x)
-        x0[3 * self.n_q :] = gyr.ravel()
+        x0[3 * self.n_q : 3 * self.n_q + 3 * n] = gyr.ravel()
         pr = self.params
         var = np.concatenate([
             np.full(self.n_q, pr.sigma_q0**2),
             np.full(self.n_q, pr.sigma_qdot0**2),
             np.full(self.n_q, pr.sigma_qddot0**2),
             np.full(3 * n, pr.sigma_bias0**2),
+            np.full(3 * n, pr.sigma_mount0**2),
         ])
         self.set_state(x0, np.diag(var))
         self._dt_pending = 0.0
