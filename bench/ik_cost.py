@@ -8,6 +8,12 @@ difference in dq.
 
     .venv/bin/python bench/ik_cost.py [--ticks 5000] [--attitude] [--accuracy]
         [--no-polish] [--eps 1e-3] [--damping-only]
+        [--experiment track_circle [--set robot=PATH ...]]
+
+``--experiment`` builds the IK exactly as the control loop does for that
+experiment (its ``[ik]`` weights and limits, its robot file, the tension
+limit of elastic tendons): the loop's IK in isolation, without the plant
+stepping between ticks (which costs it cache misses in the loop).
 """
 
 from __future__ import annotations
@@ -51,16 +57,28 @@ def main() -> int:
     ap.add_argument("--eps", type=float, default=1e-3, help="OSQP eps_abs = eps_rel [-]")
     ap.add_argument("--damping-only", action="store_true",
                     help="regularise the null space by damping 1/rad instead of the posture task")
+    ap.add_argument("--experiment", help="build the IK as the loop does for this experiment")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="experiment override, e.g. robot=/path/robot.toml")
     args = ap.parse_args()
 
-    desc = load_description()
-    kin = Kinematics(desc)
     dt = args.dt
-    tasks = default_tasks(args.attitude)
-    if args.damping_only:
-        tasks = [t for t in tasks if not isinstance(t, PostureTask)] + [DampingTask(1.0)]
-    tuning = OsqpTuning(eps_abs=args.eps, eps_rel=args.eps, polishing=not args.no_polish)
-    ik = IkSolver(kin, tasks, default_limits(), dt, tuning, codegen=not args.no_codegen)
+    if args.experiment:
+        from controller.experiments import load_experiment
+        from controller.loop import build_ik
+
+        exp = load_experiment(args.experiment, list(args.set))
+        desc = load_description(exp.robot_file)
+        kin = Kinematics(desc)
+        ik = build_ik(kin, exp.ik, dt, "attitude" if args.attitude else "position")
+    else:
+        desc = load_description()
+        kin = Kinematics(desc)
+        tasks = default_tasks(args.attitude)
+        if args.damping_only:
+            tasks = [t for t in tasks if not isinstance(t, PostureTask)] + [DampingTask(1.0)]
+        tuning = OsqpTuning(eps_abs=args.eps, eps_rel=args.eps, polishing=not args.no_polish)
+        ik = IkSolver(kin, tasks, default_limits(), dt, tuning, codegen=not args.no_codegen)
     m = desc.motors
     mm = kin.motor_matrix
     q = np.array([0.3, 0.1, -0.2, 0.4, 0.5, -0.3])

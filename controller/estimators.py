@@ -33,6 +33,7 @@ of :meth:`~EstimatorBank.update` (tested to the bit).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import casadi as ca
@@ -184,7 +185,7 @@ class EstimatorBank:
         self._g = np.zeros(3)
         self._quats_paper = np.zeros((n, 4))
         self._quats_tdcr = np.zeros((n, 4))
-        self._last_t = np.full(n, np.nan)
+        self._last_t = [math.nan] * n  # a list: cheaper to index than an array
         self._dt0 = 1.0 / rate_hz
         self._acc_sum = np.zeros((n, 3))
         self._acc_count = np.zeros(n)
@@ -208,6 +209,9 @@ class EstimatorBank:
             # The gate is the bank's acceptance test: TdcrFilter's input check.
             gate = self.tdcr_filters[0].saturation
             self._step = FeedbackImuStep(filters, shape, self.gyro_offset, gate)
+            self._rows_flat = self._step.rows.reshape(-1)
+            self._rows_used = self._step.rows[:, 6]  # the dt each IMU's step used
+            self._vals: list[float] = []
             # Once calibrated the shape's q is the compiled step's output.
             self._fb_shape = shape
 
@@ -332,8 +336,9 @@ class EstimatorBank:
         if step is None or len(imu) != n:
             return False
         last = self._last_t
-        rows = step.rows
         dt0 = self._dt0
+        vals = self._vals
+        vals.clear()
         for i in range(n):
             s = imu[i]
             if s.imu != i:
@@ -342,10 +347,10 @@ class EstimatorBank:
             dt = s.t - li if li == li else dt0
             if not dt > 0.0:
                 dt = dt0
-            r = rows[i]
-            r[0:3] = s.gyro
-            r[3:6] = s.acc
-            r[6] = dt
+            vals.extend(s.gyro)
+            vals.extend(s.acc)
+            vals.append(dt)
+        self._rows_flat[:] = vals  # one conversion for the whole frame
         if not step():
             return False
         step.commit()
@@ -354,7 +359,6 @@ class EstimatorBank:
             last[i] = imu[i].t
         self.samples_used += n
         self.imu_frames_dropped += frame.dropped
-        self._rows_used = rows[:, 6]
         self.fast_frames += 1
         return True
 

@@ -48,7 +48,7 @@ from controller.ik import (
     TipAttitudeTask,
     TipPositionTask,
 )
-from controller.metrics import RunStats
+from controller.metrics import RunStats, percentiles_us
 from controller.recording import SensorRecorder
 from controller.smoothing import MotorSmoother
 from estimation.kinematics import Kinematics
@@ -113,14 +113,10 @@ class LoopResult:
     cycle_s: Array = field(default_factory=lambda: np.zeros(0))
 
     def cycle_block(self) -> dict[str, float]:
-        """``cycle_us_{median,p99,max}`` [us] of :attr:`cycle_s` (NaN if empty)."""
-        c = self.cycle_s * 1e6
-        if c.size == 0:
-            return {"cycle_us_median": math.nan, "cycle_us_p99": math.nan,
-                    "cycle_us_max": math.nan}
-        return {"cycle_us_median": round(float(np.median(c)), 4),
-                "cycle_us_p99": round(float(np.percentile(c, 99)), 4),
-                "cycle_us_max": round(float(c.max()), 4)}
+        """``cycle_us_{median,p99,max}`` of :attr:`cycle_s` [us] (NaN if empty)."""
+        c = percentiles_us(self.cycle_s)
+        return {"cycle_us_median": c["median"], "cycle_us_p99": c["p99"],
+                "cycle_us_max": c["max"]}
 
 
 def build_ik(kin: Kinematics, cfg: IkConfig, dt: float, reference_kind: str) -> IkSolver:

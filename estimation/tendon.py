@@ -43,16 +43,20 @@ class TendonEstimator:
         self.rejected = 0
         # q = M^+ alpha and a finiteness flag in one compiled call (numpy's
         # isfinite + dot on six entries cost several microseconds a tick).
+        # M^+ is an input (bound once), so one compiled function serves every
+        # robot of the same size.
         alpha = ca.SX.sym("alpha", m.shape[0])
-        q = ca.DM(self._pinv) @ alpha
+        pinv = ca.SX.sym("pinv", m.shape[1], m.shape[0])
+        q = pinv @ alpha
         # NaN compares false, so "finite" is "|a| < inf" on every entry.
         finite = ca.SX(1)
         for i in range(m.shape[0]):
             finite = ca.logic_and(finite, ca.fabs(alpha[i]) < math.inf)
         flag = ca.if_else(finite, 0.0, 1.0)
         self._fast = FastFunction(compile_native(
-            ca.Function("tendon_estimate", [alpha], [ca.vertcat(q, flag)]))[0])
+            ca.Function("tendon_estimate", [alpha, pinv], [ca.vertcat(q, flag)]))[0])
         self._alpha = self._fast.args[0]
+        self._fast.args[1][:] = self._pinv.ravel(order="F")
         self._out = self._fast.res[0]
         self._nq = m.shape[1]
 

@@ -36,7 +36,8 @@ def test_closed_loop_tracks_a_circle_on_an_exact_robot(desc, feedback):
     raw = json.loads(json.dumps(CIRCLE))
     raw["controller"]["feedback"] = feedback
     exp, kin, ref, robot = make(desc, raw)
-    res = ControlLoop(exp, robot, kin, ref).run(ref.duration)
+    loop = ControlLoop(exp, robot, kin, ref)
+    res = loop.run(ref.duration)
     assert res.complete and res.health["qp_failures"] == 0
     tr = res.stats.tracking_block()
     # Exact robot, ideal IMUs: tracking is limited by the smoother's lag only.
@@ -49,6 +50,14 @@ def test_closed_loop_tracks_a_circle_on_an_exact_robot(desc, feedback):
     # gentle accelerations of this circle show in its estimate.
     assert est["paper"]["tip_rmse_mm"] < 10.0, est["paper"]
     assert res.tick_s.size == res.ticks and len(res.trace) > 0
+    # The cycle is the tick plus the work after the write (side estimators, scoring).
+    assert res.cycle_s.size == res.ticks and np.all(res.cycle_s >= res.tick_s)
+    block = res.cycle_block()
+    assert block["cycle_us_median"] >= float(np.median(res.tick_s)) * 1e6
+    if feedback in ("paper", "tdcr"):
+        # After calibration every frame's feedback part ran as the one compiled call.
+        after = res.ticks - round(exp.controller.calibration_s * exp.controller.rate_hz)
+        assert loop.bank.fast_frames >= after - 1
 
 
 def test_commands_never_exceed_motor_limits(desc):
