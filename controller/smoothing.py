@@ -216,9 +216,12 @@ class MotorSmoother:
         a_fd = (vc - v_prev) / self.dt
         a = ca.if_else(mode > 1.5, a_in, ca.if_else(mode > 0.5, a_fd, ca.DM.zeros(n)))
         a = ca.fmin(ca.fmax(a, -amax), amax)
-        # Decelerating into the target, ruckig needs |v| + a^2 / (2 j) <= v_max.
+        # Either way round, bringing a to zero at the jerk limit changes |v| by
+        # a^2 / (2 j): arriving decelerated, the approach was that much faster;
+        # leaving accelerated, the motion after the target will be. Both must
+        # stay within v_max.
         cap = ca.sqrt(2.0 * jmax * ca.fmax(vmax - ca.fabs(vc), 0.0)) * _MARGIN
-        a = ca.if_else(vc * a < 0, ca.fmin(ca.fmax(a, -cap), cap), a)
+        a = ca.fmin(ca.fmax(a, -cap), cap)
         e = p - p_cur
         mag = ca.fmin(self.gain * ca.fabs(e), ca.sqrt(2.0 * self.brake * amax * ca.fabs(e)))
         v_cmd = ca.fmin(ca.fmax(vc + ca.sign(e) * mag, -vmax), vmax)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from controller.smoothing import MotorSmoother
@@ -46,6 +46,8 @@ def _assert_within_limits(pos, vel, acc, vmax, amax, jmax):
     given_acc=st.booleans(),
     interface=st.sampled_from(["velocity", "position"]),
 )
+# A target leaving at v_max with outward acceleration: its a^2 / (2 j) used to go uncapped.
+@example(seed=1, jump=0.0, speed=42.0, hold=1, given_acc=True, interface="position")
 def test_random_targets_never_exceed_the_limits(seed, jump, speed, hold, given_acc, interface):
     """Targets jump, move faster than v_max and carry any acceleration: the output obeys."""
     rng = np.random.default_rng(seed)
