@@ -102,7 +102,7 @@ class LoopResult:
     ticks: int
     stats: RunStats
     segments: list[Segment]
-    tick_s: Array
+    tick_s: NDArray[np.float32]
     overruns: int
     health: dict[str, int]
     trace: Trace
@@ -110,7 +110,7 @@ class LoopResult:
     smoothing_summary: dict[str, Any]
     peak_tip_speed: float
     max_bend_rad: dict[str, list[float]] = field(default_factory=dict)
-    cycle_s: Array = field(default_factory=lambda: np.zeros(0))
+    cycle_s: NDArray[np.float32] = field(default_factory=lambda: np.zeros(0, np.float32))
 
     def cycle_block(self) -> dict[str, float]:
         """``cycle_us_{median,p99,max}`` of :attr:`cycle_s` [us] (NaN if empty)."""
@@ -229,8 +229,9 @@ class ControlLoop:
         ev = self.evaluator
         ctl = exp.controller
         n_ticks = int(round((self.t0 + duration) / self.dt))
-        tick_s = np.zeros(n_ticks)
-        cycle_s = np.zeros(n_ticks)
+        # float32: 8 bytes per tick for both (14 MB at 1800 s), exact to ~0.1 us
+        tick_s = np.zeros(n_ticks, dtype=np.float32)
+        cycle_s = np.zeros(n_ticks, dtype=np.float32)
         clock = time.perf_counter
         overruns = 0
         complete = False

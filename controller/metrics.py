@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -139,7 +140,7 @@ def angle_between(a: tuple[float, float, float] | Array, b: tuple[float, float, 
     return math.acos(max(-1.0, min(1.0, c)))
 
 
-def percentiles_us(samples_s: Array) -> dict[str, float]:
+def percentiles_us(samples_s: NDArray[np.floating[Any]]) -> dict[str, float]:
     """Median, p99 and max of durations given in seconds, in microseconds."""
     if samples_s.size == 0:
         return {"median": math.nan, "p99": math.nan, "max": math.nan}

@@ -51,6 +51,7 @@ def build_report(exp: Experiment, backend: str, run_dir: Path, res: LoopResult,
             "tick_us_median": _r(tick["median"]),
             "tick_us_p99": _r(tick["p99"]),
             "tick_us_max": _r(tick["max"]),
+            **{k: _r(v) for k, v in res.cycle_block().items()},
             "overruns": res.overruns,
             "real_time_factor": _r(rtf),
             "wall_s": _r(res.wall_time),
@@ -171,6 +172,8 @@ def summary_table(report: dict[str, Any]) -> str:
         f"tick [us] median {_f(tm['tick_us_median'])}  p99 {_f(tm['tick_us_p99'])}  max "
         f"{_f(tm['tick_us_max'])}  overruns {tm['overruns']}  "
         f"real-time x{_f(tm['real_time_factor'])}",
+        f"cycle [us] median {_f(tm.get('cycle_us_median'))}  p99 {_f(tm.get('cycle_us_p99'))}  "
+        f"max {_f(tm.get('cycle_us_max'))}  (tick + side estimators + scoring)",
         "health " + "  ".join(f"{k} {v}" for k, v in h.items()),
     ]
     return "\n".join(lines)
