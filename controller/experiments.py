@@ -77,12 +77,15 @@ class ControllerConfig:
         rate_hz: Control rate [Hz].
         calibration_s: Straight static window for the IMU calibration [s].
         settle_s: Hold after calibration before the reference starts [s].
+        friction_compensation: Wind each motor against the modelled tendon
+            friction (robot.toml ``[tendons] friction``) in its direction of motion.
     """
 
     feedback: str = "paper"
     rate_hz: float = 1000.0
     calibration_s: float = 1.0
     settle_s: float = 0.0
+    friction_compensation: bool = True
 
 
 @dataclass(frozen=True)
@@ -274,6 +277,7 @@ def experiment_from_dict(raw: dict[str, Any], source: str, default_name: str = "
         rate_hz=c.number("rate_hz", 1000.0, lo=10.0, hi=10000.0),
         calibration_s=c.number("calibration_s", 1.0, lo=0.1, hi=60.0),
         settle_s=c.number("settle_s", 0.0, lo=0.0, hi=60.0),
+        friction_compensation=c.boolean("friction_compensation", True),
     )
     c.finish()
 

@@ -51,7 +51,7 @@ from controller.ik import (
 from controller.metrics import RunStats, percentiles_us
 from controller.recording import SensorRecorder
 from controller.smoothing import MotorSmoother
-from estimation.kinematics import Kinematics
+from estimation.kinematics import Kinematics, friction_winding
 from hardware.errors import TdcrError
 from hardware.interface import Robot
 from hardware.messages import MotorCommand, SensorFrame
@@ -198,6 +198,12 @@ class ControlLoop:
         self.q_rate = np.zeros(self.desc.n_q)
         self.alpha_target = np.zeros(n_m)
         self.alpha_rate = np.zeros(n_m)
+        self._friction_amp = friction_winding(self.desc)
+        self._friction_on = bool(exp.controller.friction_compensation and self._friction_amp.any())
+        self._friction_eps = 0.2  # [rad/s] motor speed over which the compensation fades in
+        self._lp_gain = self.dt / 0.2  # rate low-pass, 0.2 s time constant
+        self._rate_lp = np.zeros(n_m)
+        self._fric = np.zeros(n_m)
         self.t0 = exp.controller.calibration_s + exp.controller.settle_s
         self.t_ref = -self.t0
         self.last_ref: Any = None
@@ -273,6 +279,15 @@ class ControlLoop:
                     np.multiply(res.dq, 1.0 / self.dt, out=self.q_rate)
                     np.dot(self.m, self.q_cmd, out=self.alpha_target)
                     np.dot(self.m, self.q_rate, out=self.alpha_rate)
+                if self._friction_on and t_ref >= 0.0:
+                    # wind against the holes' friction in each motor's direction of motion
+                    # direction from the low-passed motor rate: the IK's per-tick rate is
+                    # noisy, and a flickering sign would shake the robot
+                    self._rate_lp += self._lp_gain * (self.alpha_rate - self._rate_lp)
+                    np.multiply(self._rate_lp, 1.0 / self._friction_eps, out=self._fric)
+                    np.tanh(self._fric, out=self._fric)
+                    self._fric *= self._friction_amp
+                    self.alpha_target += self._fric
                 alpha = (self.smoother.update(self.alpha_target, self.alpha_rate)
                          if self.smoother is not None else self.alpha_target)
                 cmd = MotorCommand(t, alpha.copy())

@@ -392,6 +392,30 @@ def tension_map(desc: RobotDescription) -> tuple[Array, Array]:
     return t0, np.asarray(g)
 
 
+def friction_winding(desc: RobotDescription) -> Array:
+    """Extra winding per motor that cancels sliding friction [rad].
+
+    While a section bends, friction in the disk holes takes up to f from the
+    tension of the tendon whose path shortens and adds f to its antagonist's,
+    so the bend lags by their stretch. Winding each motor a further
+    f / (k rho) in its direction of motion (k = EA / l of its wound tendon)
+    restores the tension difference. Zero for inextensible tendons or f = 0.
+
+    Args:
+        desc: The robot description (``tendons.friction``).
+
+    Returns:
+        Amplitude per motor (n_motors,) [rad].
+    """
+    tp = desc.tendons
+    n_m = desc.n_motors
+    if tp.rigid or tp.friction <= 0.0:
+        return np.zeros(n_m)
+    k = tendon_stiffness(desc)
+    wound = [w for w, _ in motor_tendons(desc)]
+    return np.asarray(tp.friction / (k[wound] * desc.motors.spool_radius), dtype=float)
+
+
 def motor_tendons(desc: RobotDescription) -> list[tuple[int, int | None]]:
     """For each motor, the tendon it winds and the one it releases (or None)."""
     out: list[tuple[int, int | None]] = []

@@ -150,6 +150,8 @@ class Tendons:
         min_tension: Least tension the controller keeps on every tendon
             (taut, with a margin) [N].
         max_tension: Most tension a motor holds (stall torque / spool radius) [N].
+        friction: Most force the disk holes' friction adds to or takes from a
+            sliding tendon's tension [N] (the controller winds against it).
     """
 
     axial_stiffness: float
@@ -157,6 +159,7 @@ class Tendons:
     pretension: float
     min_tension: float = 0.0
     max_tension: float = math.inf
+    friction: float = 0.0
 
     @property
     def rigid(self) -> bool:
@@ -299,6 +302,7 @@ def description_from_dict(data: dict, source: str = "<memory>") -> RobotDescript
         pretension=pre,
         min_tension=t.number("min_tension", 0.0, lo=0.0, hi=pre),
         max_tension=math.inf if t_max == 0.0 else t_max,
+        friction=t.number("friction", 0.0, lo=0.0, hi=1e3),
     )
     if tendon_props.max_tension <= pre:
         raise t.error("max_tension", t_max, f"more than the pretension ({pre} N)")

@@ -1,5 +1,6 @@
 """The control loop on a PCC-exact robot: wiring, limits, failure holding, replay."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -23,6 +24,8 @@ CIRCLE = {
 
 
 def make(desc, raw, **robot_kw):
+    # the exact robot has no friction, so the controller's model of it has none
+    desc = dataclasses.replace(desc, tendons=dataclasses.replace(desc.tendons, friction=0.0))
     exp = experiment_from_dict(raw, "<test>")
     kin = Kinematics(desc)
     ref = build_reference(exp, kin)

@@ -9,7 +9,9 @@ import pytest
 from estimation.kinematics import (
     Kinematics,
     actuation_matrix,
+    friction_winding,
     motor_matrix,
+    motor_tendons,
     tendon_matrix,
     tendon_stiffness,
     tension_map,
@@ -107,3 +109,19 @@ def test_plant_takes_the_commanded_configuration_and_tensions(desc):
                 np.testing.assert_allclose(r.tendon_tensions(), t0 + g @ q, atol=2.5)
             else:
                 assert err > 5e-3
+
+
+def test_friction_winding_restores_the_tension_difference(desc):
+    """f / (k rho) of extra winding gives the pair back the 2 f friction takes."""
+    d = dataclasses.replace(desc, tendons=dataclasses.replace(ELASTIC, friction=1.0))
+    amp = friction_winding(d)
+    k = tendon_stiffness(d)
+    w = winding_matrix(d)
+    for motor, (wound, released) in enumerate(motor_tendons(d)):
+        # the pair's tension difference from winding this motor by amp
+        pull = k[wound] * (-w[wound, motor]) * amp[motor]
+        dt = pull + k[released] * w[released, motor] * amp[motor]
+        assert dt == pytest.approx(2.0 * d.tendons.friction)
+    assert not friction_winding(desc).any()  # no friction modelled
+    rigid = dataclasses.replace(d, tendons=dataclasses.replace(RIGID_TENDONS, friction=1.0))
+    assert not friction_winding(rigid).any()
