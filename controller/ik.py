@@ -653,7 +653,7 @@ class IkSolver:
         limits: Sequence[Limit],
         dt: float,
         tuning: OsqpTuning | None = None,
-        history: int = 1 << 20,
+        history: int = 1 << 18,
         codegen: bool = True,
         jacobian_at: str = "estimate",
     ) -> None:
@@ -681,10 +681,12 @@ class IkSolver:
         self._setup_osqp()
 
         self.history = int(history)
-        self._status = np.zeros(self.history, np.int16)
-        self._solve_t = np.zeros(self.history)
-        self._step_t = np.zeros(self.history)
-        self._iters = np.zeros(self.history, np.int32)
+        # full() writes every page now: the ring's memory is taken up front, not
+        # grown into over the first history ticks of a long run
+        self._status = np.full(self.history, 0, np.int16)
+        self._solve_t = np.full(self.history, 0.0)
+        self._step_t = np.full(self.history, 0.0)
+        self._iters = np.full(self.history, 0, np.int32)
         self.solves = 0
         self.failures = 0
         self.polish_failures = 0

@@ -235,9 +235,10 @@ class ControlLoop:
         ev = self.evaluator
         ctl = exp.controller
         n_ticks = int(round((self.t0 + duration) / self.dt))
-        # float32: 8 bytes per tick for both (14 MB at 1800 s), exact to ~0.1 us
-        tick_s = np.zeros(n_ticks, dtype=np.float32)
-        cycle_s = np.zeros(n_ticks, dtype=np.float32)
+        # float32: 8 bytes per tick for both (14 MB at 1800 s), exact to ~0.1 us;
+        # full() takes the memory up front, so the run's RSS does not grow into it
+        tick_s = np.full(n_ticks, 0.0, dtype=np.float32)
+        cycle_s = np.full(n_ticks, 0.0, dtype=np.float32)
         clock = time.perf_counter
         overruns = 0
         complete = False
