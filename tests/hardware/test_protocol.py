@@ -559,7 +559,9 @@ def test_decoder_refuses_impossible_counts(n_imus: int, n_motors: int) -> None:
 
 @pytest.mark.timeout(120)
 def test_short_fuzz_no_crash_no_hang_no_corrupted_accept_and_resync() -> None:
-    r = fuzz.run_fuzz(20_000, seed=7, raise_errors=True)  # a crash raises: test error
+    # hang: a feed using over 1 s of CPU (a busy machine's GC pauses reached the
+    # bench's 100 ms once); a real hang is caught by the SIGALRM guard anyway
+    r = fuzz.run_fuzz(20_000, seed=7, raise_errors=True, hang_s=1.0)  # a crash raises
     assert r.mutated == 20_000 and r.intact == 20_000
     assert r.crashes == 0
     assert r.hangs == 0
