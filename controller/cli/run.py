@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import signal
+import threading
 from pathlib import Path
 
 from controller.experiments import load_experiment
@@ -38,6 +40,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the command."""
+    if threading.current_thread() is threading.main_thread():
+        # Ctrl-C must stop a run even when started where SIGINT is inherited as
+        # ignored (a background job of a non-interactive shell): partial report
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     sets = list(args.set)
     if args.seed is not None:
         sets.append(f"seed={args.seed}")
