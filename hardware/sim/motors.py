@@ -42,14 +42,8 @@ numpy calls on tiny arrays costs some 20 us per physics step.
 from __future__ import annotations
 
 import functools
-import hashlib
 import math
-import os
-import shutil
-import subprocess
-import tempfile
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import casadi as ca
@@ -57,6 +51,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from hardware.description import Motors
+from hardware.native import compile_native
 
 Array = NDArray[np.float64]
 
@@ -272,41 +267,13 @@ def _tendon_prm(model: Any) -> Array:
 
 
 def compile_c(fun: ca.Function) -> ca.Function | None:
-    """``fun`` as CasADi-generated C, compiled once and cached by source hash.
+    """``fun`` as compiled C (:func:`hardware.native.compile_native`, -O1), or None.
 
-    The same scheme as ``estimation.compiled.compile_native`` (same cache
-    folder, ``$TDCR_CACHE_DIR``, and ``TDCR_NO_NATIVE=1`` to refuse), which
-    hardware may not import. Returns None without a C compiler or when the
-    build fails.
+    None without a C compiler, with ``TDCR_NO_NATIVE=1`` or when the build
+    fails; -O2 is as fast here and takes twice the build time.
     """
-    if os.environ.get("TDCR_NO_NATIVE") == "1":
-        return None
-    cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
-    if cc is None:
-        return None
-    name = fun.name()
-    gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-    gen.add(fun)
-    src = gen.dump()
-    flags = ["-O1", "-shared", "-fPIC"]  # -O2: as fast here, twice the build time
-    digest = hashlib.sha256((src + " ".join([cc, *flags])).encode()).hexdigest()[:20]
-    env = os.environ.get("TDCR_CACHE_DIR")
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    folder = Path(env) if env else Path(base) / "tdcr" / "casadi"
-    lib = folder / f"{name}_{digest}.so"
-    try:
-        if not lib.exists():
-            folder.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=folder) as tmp:
-                c_file = Path(tmp, f"{name}.c")
-                c_file.write_text(src)
-                so_tmp = Path(tmp, "lib.so")
-                subprocess.run([cc, *flags, "-o", str(so_tmp), str(c_file)],
-                               check=True, capture_output=True, timeout=600)
-                os.replace(so_tmp, lib)  # atomic: concurrent builders are safe
-        return ca.external(name, str(lib))
-    except (OSError, subprocess.SubprocessError, RuntimeError):
-        return None
+    f, backend = compile_native(fun, ("-O1",))
+    return f if backend == "c" else None
 
 
 class _Topology(NamedTuple):
