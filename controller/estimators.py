@@ -224,6 +224,15 @@ class EstimatorBank:
             collect_calibration: Accumulate accelerometer readings for the
                 straight-pose calibration (during the static window).
         """
+        self._imu_filters(frame, collect_calibration)
+        self.tendon.update(frame.motor_angles)
+        self._alpha_last = frame.motor_angles
+        if self.calibrated:
+            self._shapes()
+            self._fused(frame)
+
+    def _imu_filters(self, frame: SensorFrame, collect_calibration: bool) -> None:
+        """Every sample through both per-IMU filters (gyro offset removed), counted."""
         last = self._last_t
         for s in frame.imu:
             i = s.imu
@@ -245,11 +254,6 @@ class EstimatorBank:
                 self._gyro_sum[i] += s.gyro
                 self._acc_count[i] += 1
         self.imu_frames_dropped += frame.dropped
-        self.tendon.update(frame.motor_angles)
-        self._alpha_last = frame.motor_angles
-        if self.calibrated:
-            self._shapes()
-            self._fused(frame)
 
     def update_feedback(self, frame: SensorFrame, collect_calibration: bool = False) -> None:
         """The latency-critical part of :meth:`update`: the feedback estimator.
@@ -287,23 +291,7 @@ class EstimatorBank:
         fb = self.feedback
         if fb == "tendon" or fb == "fused":
             # As update(), less the feedback estimator.
-            last = self._last_t
-            for s in frame.imu:
-                i = s.imu
-                dt = s.t - last[i] if last[i] == last[i] else self._dt0
-                if not dt > 0.0:
-                    dt = self._dt0
-                g = self._g
-                g[:] = s.gyro
-                g -= self.gyro_offset[i]
-                ok = self.tdcr_filters[i].update(g, s.acc, dt)
-                self.paper_filters[i].update(g, s.acc, dt)
-                if not ok:
-                    self.samples_rejected += 1
-                    continue
-                last[i] = s.t
-                self.samples_used += 1
-            self.imu_frames_dropped += frame.dropped
+            self._imu_filters(frame, False)
             if fb == "fused":
                 self.tendon.update(frame.motor_angles)
             self._alpha_last = frame.motor_angles
