@@ -177,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
            or not r["report"].get("complete")]
     print(f"\nrun dirs under {out}; failed or incomplete: {', '.join(bad) or 'none'}")
     if a.json:
-        a.json.write_text(json.dumps([{k: v for k, v in r.items()} for r in rows], indent=1))
+        a.json.write_text(json.dumps(rows, indent=1))
     if a.markdown:
         a.markdown.write_text(md + "\n")
     return 1 if bad else 0
