@@ -17,12 +17,17 @@ feedback = "paper"               # paper | tdcr | tendon (open loop) | fused
 rate_hz = 1000.0                 # control rate [Hz]
 calibration_s = 1.0              # straight static window for IMU calibration [s]
 settle_s = 0.0                   # extra hold after calibration [s]
+friction_compensation = true     # wind against the modelled tendon friction
+feedback_cutoff_hz = 1.0         # [Hz] low-pass on the feedback's correction q_hat - q_cmd
+                                 # (0 = raw). A tip payload swings at ~3 Hz; the paper EKF
+                                 # reads that swing's acceleration as tilt, and fed back
+                                 # raw it closes an unstable loop (measured: docs/control.md)
 
 [ik]                             # see controller.ik
 position_weight = 1000.0         # [1/m]
 attitude_weight = 0.0            # [1/rad]; attitude references use 100 when 0
-position_gain = 1.0              # closed-loop gain K [1/s]; the paper EKF follows its
-                                 # accelerometers within ~50 ms: a faster loop on it goes unstable
+position_gain = 3.0              # closed-loop gain K [1/s]; with the 1 Hz feedback filter
+                                 # (K = 4 still stable at 0.2 kg, K = 2 with a 4 Hz filter is not)
 attitude_gain = 1.0              # [1/s]
 posture_weight = 0.1             # [1/rad] pull toward the straight pose (redundancy)
 posture_gain = 1.0               # [1/s]
@@ -79,6 +84,8 @@ class ControllerConfig:
         settle_s: Hold after calibration before the reference starts [s].
         friction_compensation: Wind each motor against the modelled tendon
             friction (robot.toml ``[tendons] friction``) in its direction of motion.
+        feedback_cutoff_hz: Corner of the low-pass on the feedback's correction
+            q_hat - q_cmd [Hz] (two first-order stages); 0 feeds q_hat back raw.
     """
 
     feedback: str = "paper"
@@ -86,6 +93,7 @@ class ControllerConfig:
     calibration_s: float = 1.0
     settle_s: float = 0.0
     friction_compensation: bool = True
+    feedback_cutoff_hz: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -107,7 +115,7 @@ class IkConfig:
 
     position_weight: float = 1000.0
     attitude_weight: float = 0.0
-    position_gain: float = 1.0
+    position_gain: float = 3.0
     attitude_gain: float = 1.0
     posture_weight: float = 0.1
     posture_gain: float = 1.0
@@ -278,6 +286,7 @@ def experiment_from_dict(raw: dict[str, Any], source: str, default_name: str = "
         calibration_s=c.number("calibration_s", 1.0, lo=0.1, hi=60.0),
         settle_s=c.number("settle_s", 0.0, lo=0.0, hi=60.0),
         friction_compensation=c.boolean("friction_compensation", True),
+        feedback_cutoff_hz=c.number("feedback_cutoff_hz", 1.0, lo=0.0, hi=1000.0),
     )
     c.finish()
 

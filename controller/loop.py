@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 from controller.estimators import ESTIMATORS, EstimatorBank
 from controller.evaluation import Evaluator, Segment, Trace
 from controller.experiments import Experiment, IkConfig
+from controller.feedback_filter import CorrectionFilter
 from controller.ik import (
     BendConeLimit,
     ConfigRateLimit,
@@ -204,6 +205,8 @@ class ControlLoop:
         self._lp_gain = self.dt / 0.2  # rate low-pass, 0.2 s time constant
         self._rate_lp = np.zeros(n_m)
         self._fric = np.zeros(n_m)
+        self.feedback_filter = CorrectionFilter(self.desc.n_q,
+                                                exp.controller.feedback_cutoff_hz, self.dt)
         self.t0 = exp.controller.calibration_s + exp.controller.settle_s
         self.t_ref = -self.t0
         self.last_ref: Any = None
@@ -214,7 +217,10 @@ class ControlLoop:
         self.segments = self.evaluator.segments
 
     def _estimate_q(self) -> Array:
-        return self.bank.q[self.feedback] if self.bank.calibrated else self.q_cmd
+        if not self.bank.calibrated:
+            return self.q_cmd
+        # once per tick: the filter advances on every call
+        return self.feedback_filter.update(self.bank.q[self.feedback], self.q_cmd)
 
     def run(self, duration: float, progress: Progress | None = None,
             should_stop: Callable[[], bool] | None = None) -> LoopResult:
