@@ -41,7 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimation.compiled import FastFunction, compile_native
-from estimation.fused import FusedEstimator, frame_arrays
+from estimation.fused import FusedEstimator, FusedParams, frame_arrays
 from estimation.imu_ekf import PaperEkf, TdcrFilter, _StreamingFilter, input_status
 from estimation.kinematics import Kinematics
 from estimation.multi_imu import MultiImuShape, shape_expression
@@ -154,6 +154,7 @@ class EstimatorBank:
         feedback: The estimator the controller closes the loop on; given, the
             bank can split each frame into :meth:`update_feedback` and
             :meth:`update_others`. None: :meth:`update` only (e.g. replay).
+        fused_params: Noise model of the fused estimator (None: the defaults).
 
     Attributes:
         q: Latest q (2n,) [rad] per estimator name (views, updated in place).
@@ -165,7 +166,7 @@ class EstimatorBank:
     """
 
     def __init__(self, desc: RobotDescription, kin: Kinematics, rate_hz: float,
-                 feedback: str | None = None) -> None:
+                 feedback: str | None = None, fused_params: FusedParams | None = None) -> None:
         if feedback is not None and feedback not in ESTIMATORS:
             raise TdcrError(f"feedback estimator '{feedback}'; expected one of {ESTIMATORS}")
         n = desc.n_imus
@@ -176,7 +177,7 @@ class EstimatorBank:
         self.paper_shape = MultiImuShape(n, desc.gravity_in_base)
         self.tdcr_shape = MultiImuShape(n, desc.gravity_in_base)
         self.tendon = TendonEstimator(kin.motor_matrix)
-        self.fused = FusedEstimator(desc, kin)
+        self.fused = FusedEstimator(desc, kin, fused_params)
         self._gyro = np.zeros((n, 3))
         self._acc = np.zeros((n, 3))
         self._valid = np.zeros(n, dtype=bool)

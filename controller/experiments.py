@@ -45,6 +45,9 @@ gain = 20.0                      # [1/s] position correction of the velocity int
 [payload]
 mass_kg = 0.0                    # [kg] at the tip
 
+[estimators.fused]               # noise model of the fused estimator (estimation.fused.FusedParams)
+sigma_acc = 0.1                  # [m/s^2] per sample; any FusedParams field, SI units
+
 [[pushes]]                       # zero or more
 disk = 10                        # disk index, base to tip
 force = [2.0, 0.0, 0.0]          # [N] in the base frame
@@ -65,6 +68,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from estimation.fused import FusedParams
 from hardware.errors import ConfigError
 from hardware.schema import Table, load_toml
 
@@ -165,6 +169,7 @@ class Experiment:
         pushes: Scheduled pushes.
         metrics_skip_s: Reference time excluded from tracking metrics [s].
         extra: Other validated tables for specialised experiments.
+        fused_params: Noise model of the fused estimator (``[estimators.fused]``).
     """
 
     name: str
@@ -184,6 +189,7 @@ class Experiment:
     pushes: tuple[Push, ...] = ()
     metrics_skip_s: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
+    fused_params: FusedParams = field(default_factory=FusedParams)
 
 
 def find_experiment(name_or_path: str) -> Path:
@@ -334,6 +340,10 @@ def experiment_from_dict(raw: dict[str, Any], source: str, default_name: str = "
     skip = m.number("skip_s", 0.0, lo=0.0)
     m.finish()
 
+    est = root.sub("estimators")
+    fused_params = FusedParams.from_table(est.sub("fused"))
+    est.finish()
+
     extra = {}
     for key in ("stages", "cycles", "faults", "bench"):
         if root.has(key):
@@ -357,4 +367,5 @@ def experiment_from_dict(raw: dict[str, Any], source: str, default_name: str = "
         pushes=tuple(pushes),
         metrics_skip_s=skip,
         extra=extra,
+        fused_params=fused_params,
     )

@@ -182,7 +182,7 @@ class ControlLoop:
         self.dt = 1.0 / exp.controller.rate_hz
         self.m = kin.motor_matrix
         self.bank = EstimatorBank(self.desc, kin, exp.controller.rate_hz,
-                                  exp.controller.feedback)
+                                  exp.controller.feedback, exp.fused_params)
         self.ik = build_ik(kin, exp.ik, self.dt,
                            "position" if reference.kind == "configuration" else reference.kind)
         self._cone = np.array([s.max_bend * math.cos(math.pi / exp.ik.cone_facets)

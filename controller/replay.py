@@ -45,7 +45,7 @@ def replay(run_dir: Path) -> dict[str, Any]:
     desc = load_description(exp.robot_file)
     kin = Kinematics(desc)
     reference = build_reference(exp, kin)
-    bank = EstimatorBank(desc, kin, exp.controller.rate_hz)
+    bank = EstimatorBank(desc, kin, exp.controller.rate_hz, fused_params=exp.fused_params)
     t0 = exp.controller.calibration_s + exp.controller.settle_s
     ev = Evaluator(kin, ESTIMATORS, reference, exp.controller.feedback, t0,
                    exp.metrics_skip_s, build_segments(exp))

@@ -50,8 +50,16 @@ bend and a mounting tilt look alike, it also takes part of the weight of the
 accelerometers. That is a weakness of the eps states: on synthetic data a
 0.2 rad error of the tendon model moves the estimate by about 13 % of it
 (static) to 31 % (moving), against 0.1 % without eps (``test_fused``, marked
-xfail). On the plant's payload sweep the 480 g stage reads 8.4 mm (4.9 mm
-without eps).
+xfail). ``yaw_anchor = 1`` takes IMU 0's mounting yaw as known, which fixes
+the azimuth without the prior: the moving pull drops to 0.5 %, the static one
+to 10 %. It is off by default because the plant's IMU 0 is mounted 1.2 deg off
+in yaw: anchored, the circle's tip RMSE goes 0.73 -> 1.34 mm. Use it where the
+IMUs are keyed to their disks. On the plant's payload sweep the 480 g stage
+reads 8.4 mm (anchored 9.2 mm, without eps 7.2 mm, a 100x weaker prior 8.6 mm:
+the growth with load is not the prior's pull).
+
+Every field of :class:`FusedParams` can be set per experiment in its
+``[estimators.fused]`` table (or ``--set estimators.fused.KEY=VALUE``).
 
 Start-up (:meth:`FusedEstimator.calibrate`): a straight static window gives
 each mounting tilt D_i, the readings f0_i, the initial biases (mean gyro) and
@@ -131,6 +139,13 @@ class FusedParams:
             accelerometer offsets: 0.03).
         sigma_mount_walk: Random-walk density of the mounting corrections
             [rad/sqrt(s)].
+        sigma_mount_yaw0: Initial standard deviation of the yaw (about the
+            disk normal) of each mounting correction [rad].
+        yaw_anchor: 1 to take IMU 0's mounting yaw as known (its correction
+            starts at 0 with variance 0), 0 to estimate it like the others.
+            With every yaw free, turning all bends and all yaws together about
+            the vertical changes no reading, and only the tendon prior fixes
+            the robot's azimuth [-].
         gyro_saturation: Gyro full scale; a component at or beyond it is
             rejected [rad/s].
         acc_saturation: Accelerometer full scale, likewise [m/s^2].
@@ -149,6 +164,8 @@ class FusedParams:
     sigma_bias0: float = 2.0e-3
     sigma_mount0: float = 0.03
     sigma_mount_walk: float = 1.0e-6
+    sigma_mount_yaw0: float = 0.03
+    yaw_anchor: float = 0.0
     gyro_saturation: float = 34.9
     acc_saturation: float = 156.9
 
@@ -166,6 +183,8 @@ class FusedParams:
         "sigma_bias0": (1e-12, 10.0),
         "sigma_mount0": (1e-9, 1.0),
         "sigma_mount_walk": (0.0, 1.0),
+        "sigma_mount_yaw0": (0.0, 1.0),
+        "yaw_anchor": (0.0, 1.0),
         "gyro_saturation": (1e-3, math.inf),
         "acc_saturation": (1e-3, math.inf),
     }
@@ -915,12 +934,16 @@ class FusedEstimator:
         x0 = np.zeros(self.n_x)
         x0[3 * self.n_q : 3 * self.n_q + 3 * n] = gyr.ravel()
         pr = self.params
+        mount_var = np.full((n, 3), pr.sigma_mount0**2)
+        mount_var[:, 2] = pr.sigma_mount_yaw0**2
+        if pr.yaw_anchor:
+            mount_var[0, 2] = 0.0  # the azimuth anchor (see FusedParams.yaw_anchor)
         var = np.concatenate([
             np.full(self.n_q, pr.sigma_q0**2),
             np.full(self.n_q, pr.sigma_qdot0**2),
             np.full(self.n_q, pr.sigma_qddot0**2),
             np.full(3 * n, pr.sigma_bias0**2),
-            np.full(3 * n, pr.sigma_mount0**2),
+            mount_var.ravel(),
         ])
         self.set_state(x0, np.diag(var))
         self._dt_pending = 0.0

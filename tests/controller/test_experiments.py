@@ -76,3 +76,26 @@ def test_parse_overrides_and_malformed():
 def test_unknown_experiment_lists_known():
     with pytest.raises(ConfigError, match="one of"):
         find_experiment("no_such_experiment")
+
+
+def test_fused_noise_model_is_set_per_experiment_and_reaches_the_estimator(exp_file, desc):
+    from controller.estimators import EstimatorBank
+    from estimation.fused import FusedParams
+    from estimation.kinematics import Kinematics
+
+    e = load_experiment(str(exp_file), ["estimators.fused.sigma_acc=1.0",
+                                        "estimators.fused.yaw_anchor=1"])
+    assert e.fused_params == FusedParams(sigma_acc=1.0, yaw_anchor=1.0)
+    assert load_experiment(str(exp_file)).fused_params == FusedParams()
+    bank = EstimatorBank(desc, Kinematics(desc), 1000.0, "fused", e.fused_params)
+    assert bank.fused.params.sigma_acc == 1.0
+    with pytest.raises(ConfigError, match="sigma_bogus"):
+        load_experiment(str(exp_file), ["estimators.fused.sigma_bogus=1"])
+    with pytest.raises(ConfigError, match="sigma_acc"):
+        load_experiment(str(exp_file), ["estimators.fused.sigma_acc=-1"])
+
+
+def test_feedback_cutoff_is_validated(exp_file):
+    assert load_experiment(str(exp_file)).controller.feedback_cutoff_hz == 1.0
+    with pytest.raises(ConfigError, match="feedback_cutoff_hz"):
+        load_experiment(str(exp_file), ["controller.feedback_cutoff_hz=-1"])

@@ -363,6 +363,31 @@ def test_a_biased_tendon_model_does_not_pull_the_estimate(kin, params):
     assert np.abs(out[0][-1] - BENT).max() < 3e-3
 
 
+def test_yaw_anchor_makes_the_azimuth_independent_of_the_tendon_model(kin, params):
+    """With every mounting yaw free, the robot's azimuth is only fixed by the
+    tendon prior, so a moving run follows a 0.2 rad tendon-model error by
+    about 30 %; anchoring IMU 0's yaw (``yaw_anchor``) removes that pull."""
+    offset = 0.2
+    pulls = {}
+    for anchor in (0.0, 1.0):
+        p = dataclasses.replace(params, yaw_anchor=anchor)
+        out = []
+        for shift in (0.0, offset):
+            est, _ = make(kin, p)
+            sim = simulate(kin, p, 17.0, seed=5)
+            alpha = sim.alpha.copy()
+            alpha[sim.k_cal :] += kin.motor_matrix @ np.full(6, shift)
+            calibrate(est, sim)
+            xs, _ = run(est, sim._replace(alpha=alpha))
+            out.append(xs[:, :6])
+        pulls[anchor] = float(np.abs(out[1] - out[0])[-5000:].max()) / offset
+        assert np.abs(out[0] - sim.q[sim.k_cal :])[-5000:].max() < 3e-3
+    print(f"pull of a tendon-model error: free yaws {100 * pulls[0.0]:.1f} %,"
+          f" anchored {100 * pulls[1.0]:.1f} %")
+    assert pulls[0.0] > 0.1  # the unobservable azimuth, as documented
+    assert pulls[1.0] < 0.02
+
+
 def test_robust_weighting_rejects_an_unmodelled_knock(kin, params):
     """200 ms of unmodelled 3.7 m/s^2 on the tip IMU's accelerometer."""
     peaks = {}
