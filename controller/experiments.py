@@ -13,7 +13,7 @@ robot = "robot.toml"             # relative to config/ (or absolute)
 sim = "sim.toml"
 
 [controller]
-feedback = "paper"               # paper | tdcr | tendon (open loop) | fused
+feedback = "fused"               # fused (ours) | paper | tdcr | tendon (open loop)
 rate_hz = 1000.0                 # control rate [Hz]
 calibration_s = 1.0              # straight static window for IMU calibration [s]
 settle_s = 0.0                   # extra hold after calibration [s]
@@ -92,7 +92,7 @@ class ControllerConfig:
             q_hat - q_cmd [Hz] (two first-order stages); 0 feeds q_hat back raw.
     """
 
-    feedback: str = "paper"
+    feedback: str = "fused"
     rate_hz: float = 1000.0
     calibration_s: float = 1.0
     settle_s: float = 0.0
@@ -287,7 +287,7 @@ def experiment_from_dict(raw: dict[str, Any], source: str, default_name: str = "
 
     c = root.sub("controller")
     controller = ControllerConfig(
-        feedback=c.string("feedback", "paper", choices=FEEDBACKS),
+        feedback=c.string("feedback", "fused", choices=FEEDBACKS),
         rate_hz=c.number("rate_hz", 1000.0, lo=10.0, hi=10000.0),
         calibration_s=c.number("calibration_s", 1.0, lo=0.1, hi=60.0),
         settle_s=c.number("settle_s", 0.0, lo=0.0, hi=60.0),
