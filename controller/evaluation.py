@@ -33,6 +33,16 @@ from trajectories.base import Reference
 Array = NDArray[np.float64]
 
 
+def _rot_of_quat(q: Any) -> Array:
+    """Rotation matrix of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = (float(v) for v in q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
 class Trace:
     """Decimated series for plots, in one fixed float64 buffer (bounded memory).
 
@@ -40,9 +50,9 @@ class Trace:
     estimator its tip (3) and error (1). The buffer holds at most ``budget``
     rows: when it is full every other row is dropped and from then on only
     every ``stride``-th offered row is kept, so the rows stay evenly spaced and
-    a run of any length keeps the same memory (about 6 MB at the default
-    budget with 3 estimators). Metrics never come from here: they are
-    accumulated at the full motion-capture rate.
+    a run of any length keeps the same memory (about 7 MB at the default
+    budget with 4 estimators, taken up front). Metrics never come from here:
+    they are accumulated at the full motion-capture rate.
 
     Args:
         estimators: Estimator names, in column order.
@@ -61,8 +71,9 @@ class Trace:
         self.names = tuple(estimators)
         self.width = self._BASE + 4 * len(self.names)
         self.budget = budget
-        # np.empty maps pages lazily: a short run touches only the rows it writes.
-        self._buf = np.empty((budget, self.width))
+        # full() writes every page now: with np.empty the pages were mapped as rows
+        # came in, and the run's RSS grew for the first 650 s (50 rows/s) of a run
+        self._buf = np.full((budget, self.width), np.nan)
         self.n = 0
         self.stride = 1
         self.offered = 0
@@ -173,13 +184,37 @@ class Evaluator:
         self.peak_tip_speed = 0.0
         self.max_bend = {k: [0.0] * (kin.n_q // 2) for k in self.names}
         self.payload_kg = 0.0
+        self._ends = [j for j, d in enumerate(kin.disks) if d.is_end]
+        self._q_true = np.zeros(kin.n_q)
 
     def _new_stats(self) -> RunStats:
         st = RunStats()
         for name in self.names:
             st.estimation[name] = ErrorStats()
             st.estimation_rp[name] = ErrorStats()
+            st.bend[name] = ErrorStats()
         return st
+
+    def _truth_bends(self, gt: GroundTruth) -> bool:
+        """Bending vectors of the truth end disks into ``_q_true`` (torsion dropped).
+
+        Section i's bend is the one that tilts end disk i-1's z axis onto end
+        disk i's, as the multi-IMU step defines it. False if the capture has
+        no disk poses.
+        """
+        if len(gt.disks) != len(self.kin.disks):
+            return False
+        prev = np.eye(3)
+        q = self._q_true
+        for i, j in enumerate(self._ends):
+            rot = _rot_of_quat(gt.disks[j].quat)
+            z = prev.T @ rot[:, 2]
+            th = math.atan2(math.hypot(z[0], z[1]), z[2])
+            ph = math.atan2(z[1], z[0])
+            q[2 * i] = th * math.cos(ph)
+            q[2 * i + 1] = th * math.sin(ph)
+            prev = rot
+        return True
 
     def _segment(self, tr: float) -> Segment | None:
         while self._seg < len(self.segments) and tr >= self.segments[self._seg].end:
@@ -216,6 +251,13 @@ class Evaluator:
         fast_tip = self.kin.fast_tip
         tips: dict[str, Array] = {}
         fb_rp = (math.nan, math.nan)
+        have_bends = self._truth_bends(gt)
+        if have_bends:
+            fast_tip(self._q_true)
+            e_floor = float(np.linalg.norm(fast_tip.res[0] - truth_p))
+            for st in targets:
+                st.pcc_floor.add(e_floor)
+        n_sec = len(self._ends)
         for name in self.names:
             qn = q[name]
             fast_tip(qn)
@@ -229,6 +271,12 @@ class Evaluator:
             for st in targets:
                 st.estimation[name].add(e)
                 st.estimation_rp[name].add(e_rp)
+            if have_bends:
+                qt = self._q_true
+                for i in range(n_sec):
+                    e_b = math.hypot(qn[2 * i] - qt[2 * i], qn[2 * i + 1] - qt[2 * i + 1])
+                    for st in targets:
+                        st.bend[name].add(e_b)
             mb = self.max_bend[name]
             for i in range(len(mb)):
                 th = math.hypot(qn[2 * i], qn[2 * i + 1])

@@ -65,6 +65,11 @@ class RunStats:
         control_pitch: Feedback estimate's pitch against the reference [rad].
         estimation: Per estimator, its tip against the truth tip [m].
         estimation_rp: Per estimator, its tip inclination against the truth [rad].
+        bend: Per estimator, its bending vectors against the truth end disks'
+            (one sample per section) [rad].
+        pcc_floor: PCC tip of the truth end disks' bends against the truth tip:
+            the model's own error, which no PCC estimator can go below
+            except by luck [m].
     """
 
     tip: ErrorStats = field(default_factory=ErrorStats)
@@ -75,6 +80,8 @@ class RunStats:
     control_pitch: ErrorStats = field(default_factory=ErrorStats)
     estimation: dict[str, ErrorStats] = field(default_factory=dict)
     estimation_rp: dict[str, ErrorStats] = field(default_factory=dict)
+    bend: dict[str, ErrorStats] = field(default_factory=dict)
+    pcc_floor: ErrorStats = field(default_factory=ErrorStats)
 
     def tracking_block(self) -> dict[str, float | None]:
         """The report's ``tracking`` block (mm and degrees, as named)."""
@@ -96,13 +103,22 @@ class RunStats:
         out = {}
         for name, st in self.estimation.items():
             rp = self.estimation_rp.get(name, ErrorStats())
+            bd = self.bend.get(name, ErrorStats())
             out[name] = {
                 "tip_rmse_mm": _mm(st.rms),
                 "tip_max_mm": _mm(st.max_abs if st.n else math.nan),
                 "inclination_rms_deg": _deg(rp.rms),
+                "bend_rmse_mrad": _mm(bd.rms),  # x 1000 as for mm
                 "samples": st.n,
             }
         return out
+
+    def model_block(self) -> dict[str, float | None]:
+        """The report's ``model`` block: the PCC model's own tip error [mm]."""
+        f = self.pcc_floor
+        return {"pcc_tip_rmse_mm": _mm(f.rms),
+                "pcc_tip_max_mm": _mm(f.max_abs if f.n else math.nan),
+                "samples": f.n}
 
 
 def _mm(x: float) -> float | None:

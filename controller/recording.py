@@ -9,12 +9,16 @@ Files (float64 rows, little-endian):
 
 - ``imu.f64``: tick, imu, t [s], gyro x y z [rad/s], acc x y z [m/s^2]
 - ``motors.f64``: tick, t [s], dropped [-], motor angles... [rad]
-- ``truth.f64``: tick, t [s], tip x y z [m], tip quaternion w x y z
+- ``truth.f64``: tick, t [s], tip x y z [m], tip quaternion w x y z, then the
+  quaternion w x y z of each recorded disk (the end disks: the bends they
+  imply score each estimator's shape; NaN when the capture has no disks)
 """
 
 from __future__ import annotations
 
 import json
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
@@ -70,17 +74,22 @@ class SensorRecorder:
         n_motors: Motors [-].
         meta: Extra facts for the manifest (rates, calibration time...).
         chunk: Rows held in memory per file before a write [-].
+        truth_disks: Indices of the disks whose captured orientation is
+            recorded too (the end disks) [-].
     """
 
     def __init__(self, run_dir: Path, n_imus: int, n_motors: int,
-                 meta: dict[str, object] | None = None, chunk: int = 8192) -> None:
+                 meta: dict[str, object] | None = None, chunk: int = 8192,
+                 truth_disks: Sequence[int] = ()) -> None:
         self.run_dir = run_dir
         self.n_imus = n_imus
         self.n_motors = n_motors
         self.meta = dict(meta or {})
+        self.truth_disks = tuple(int(j) for j in truth_disks)
         self.imu = _Chunked(run_dir / "imu.f64", 9, chunk)
         self.motors = _Chunked(run_dir / "motors.f64", 3 + n_motors, chunk)
-        self.truth = _Chunked(run_dir / "truth.f64", 9, max(256, chunk // 4))
+        self.truth = _Chunked(run_dir / "truth.f64", 9 + 4 * len(self.truth_disks),
+                              max(256, chunk // 4))
         self.closed = False
         self._write_manifest(complete=False)
 
@@ -104,6 +113,9 @@ class SensorRecorder:
             r[1] = gt.t
             r[2:5] = gt.tip.position
             r[5:9] = gt.tip.quat
+            nd = len(gt.disks)
+            for i, j in enumerate(self.truth_disks):
+                r[9 + 4 * i : 13 + 4 * i] = gt.disks[j].quat if j < nd else math.nan
 
     def _write_manifest(self, complete: bool) -> None:
         doc = {
@@ -114,8 +126,10 @@ class SensorRecorder:
             "files": {
                 "imu.f64": ["tick", "imu", "t", "gx", "gy", "gz", "ax", "ay", "az"],
                 "motors.f64": ["tick", "t", "dropped"] + [f"m{i}" for i in range(self.n_motors)],
-                "truth.f64": ["tick", "t", "x", "y", "z", "qw", "qx", "qy", "qz"],
+                "truth.f64": ["tick", "t", "x", "y", "z", "qw", "qx", "qy", "qz"]
+                + [f"d{j}{c}" for j in self.truth_disks for c in ("qw", "qx", "qy", "qz")],
             },
+            "truth_disks": list(self.truth_disks),
             "rows": {"imu.f64": self.imu.rows, "motors.f64": self.motors.rows,
                      "truth.f64": self.truth.rows},
             "meta": self.meta,
@@ -139,8 +153,9 @@ class Recording:
     Attributes:
         imu: (K, 9) rows of imu.f64.
         motors: (T, 3 + m) rows of motors.f64.
-        truth: (G, 9) rows of truth.f64.
+        truth: (G, 9 + 4 d) rows of truth.f64.
         meta: The manifest's meta block.
+        truth_disks: Disks whose orientations follow the tip in ``truth`` [-].
         n_imus: IMUs [-].
         n_motors: Motors [-].
     """
@@ -151,6 +166,7 @@ class Recording:
     meta: dict[str, object]
     n_imus: int
     n_motors: int
+    truth_disks: tuple[int, ...] = ()
 
 
 def load_recording(run_dir: Path) -> Recording:
@@ -175,4 +191,5 @@ def load_recording(run_dir: Path) -> Recording:
         a = a[: (a.size // w) * w]  # a torn last row (killed run) is dropped
         out[name] = a.reshape(-1, w)
     return Recording(out["imu.f64"], out["motors.f64"], out["truth.f64"], doc.get("meta", {}),
-                     int(doc["n_imus"]), int(doc["n_motors"]))
+                     int(doc["n_imus"]), int(doc["n_motors"]),
+                     tuple(int(j) for j in doc.get("truth_disks", ())))

@@ -24,6 +24,8 @@ from hardware.errors import DataError
 from hardware.messages import GroundTruth, ImuSample, Pose, SensorFrame
 from hardware.schema import load_toml
 
+_NO_POSE = Pose((0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))  # a disk the recording does not hold
+
 
 def replay(run_dir: Path) -> dict[str, Any]:
     """Replay a run dir's recording through the estimators.
@@ -65,8 +67,15 @@ def replay(run_dir: Path) -> dict[str, Any]:
         truths = []
         while gi < len(truth_ticks) and truth_ticks[gi] == k:
             r = rec.truth[gi]
+            disks: tuple[Pose, ...] = ()
+            if rec.truth_disks and np.all(np.isfinite(r[9:])):
+                dl = [_NO_POSE] * len(kin.disks)
+                for i, j in enumerate(rec.truth_disks):
+                    q4 = r[9 + 4 * i : 13 + 4 * i]
+                    dl[j] = Pose((0.0, 0.0, 0.0), (q4[0], q4[1], q4[2], q4[3]))
+                disks = tuple(dl)
             truths.append(GroundTruth(float(r[1]), Pose((r[2], r[3], r[4]),
-                                                        (r[5], r[6], r[7], r[8])), ()))
+                                                        (r[5], r[6], r[7], r[8])), disks))
             gi += 1
         frame = SensorFrame(float(row[1]), tuple(samples), row[3:].copy(), (), int(row[2]))
         t = (k + 1) * dt
@@ -75,5 +84,6 @@ def replay(run_dir: Path) -> dict[str, Any]:
             bank.calibrate()
         for gt in truths:
             ev.on_truth(gt, bank.q, bank.calibrated)
-    return {"estimation": ev.stats.estimation_block(), "ticks": len(rec.motors),
+    return {"estimation": ev.stats.estimation_block(), "model": ev.stats.model_block(),
+            "ticks": len(rec.motors),
             "samples_rejected": bank.samples_rejected}

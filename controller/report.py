@@ -47,6 +47,7 @@ def build_report(exp: Experiment, backend: str, run_dir: Path, res: LoopResult,
         "payload_kg": exp.payload_kg,
         "tracking": res.stats.tracking_block(),
         "estimation": res.stats.estimation_block(),
+        "model": res.stats.model_block(),
         "timing": {
             "tick_us_median": _r(tick["median"]),
             "tick_us_p99": _r(tick["p99"]),
@@ -74,6 +75,7 @@ def build_report(exp: Experiment, backend: str, run_dir: Path, res: LoopResult,
                 "payload_kg": s.payload_kg if s.payload_kg >= 0.0 else exp.payload_kg,
                 "tracking": s.stats.tracking_block(),
                 "estimation": s.stats.estimation_block(),
+                "model": s.stats.model_block(),
             }
             for s in res.segments
         ]
@@ -161,10 +163,16 @@ def summary_table(report: dict[str, Any]) -> str:
         f"{'  pitch [deg]':34s} {_f(tr['pitch_rms_deg']):>10s} {_f(tr['pitch_max_deg']):>10s}",
         f"{'  control: estimate vs ref [mm]':34s} {_f(tr['tip_rmse_vs_estimate_mm']):>10s}",
         "",
-        f"{'estimation (estimate vs truth)':34s} {'RMSE mm':>10s} {'max mm':>10s}",
+        f"{'estimation (estimate vs truth)':34s} {'RMSE mm':>10s} {'max mm':>10s}"
+        f" {'bend mrad':>10s}",
     ]
     for name, e in report["estimation"].items():
-        lines.append(f"  {name:32s} {_f(e['tip_rmse_mm']):>10s} {_f(e['tip_max_mm']):>10s}")
+        lines.append(f"  {name:32s} {_f(e['tip_rmse_mm']):>10s} {_f(e['tip_max_mm']):>10s}"
+                     f" {_f(e.get('bend_rmse_mrad')):>10s}")
+    md = report.get("model")
+    if md and md.get("samples"):
+        lines.append(f"  {'PCC floor (true bends, PCC tip)':32s} {_f(md['pcc_tip_rmse_mm']):>10s}"
+                     f" {_f(md['pcc_tip_max_mm']):>10s}")
     tm = report["timing"]
     h = report["health"]
     lines += [

@@ -50,7 +50,9 @@ class RunOptions:
         baud: Baud rate (``serial`` backend).
         progress: Show a progress bar.
         quiet: Print no summary.
-        telemetry: Write the rerun recording (``recording.rrd``).
+        telemetry: Write the rerun recording (``recording.rrd``, and
+            ``recording-001.rrd``... for runs longer than one part, see
+            :data:`controller.telemetry.FILE_PART_S`).
         spawn: Also open a rerun viewer (bound to localhost).
         connect: Also stream to a running viewer at this URL or port.
     """
@@ -174,7 +176,8 @@ def run_experiment(exp: Experiment, opts: RunOptions) -> tuple[dict[str, Any], P
     (run_dir / "config.toml").write_text(tomli_w.dumps(_tomlable(exp.raw)))
     robot = make_robot(exp, desc, opts)
     recorder = SensorRecorder(run_dir, desc.n_imus, desc.n_motors,
-                              meta={"rate_hz": exp.controller.rate_hz, "backend": opts.backend})
+                              meta={"rate_hz": exp.controller.rate_hz, "backend": opts.backend},
+                              truth_disks=[j for j, d in enumerate(kin.disks) if d.is_end])
     tel: Any = None
     bar: Any = None
     res: LoopResult | None = None
@@ -201,7 +204,8 @@ def run_experiment(exp: Experiment, opts: RunOptions) -> tuple[dict[str, Any], P
     extra: dict[str, Any] = {}
     if tel is not None and tel.ticks:
         extra["telemetry"] = {"us_per_tick": round(1e6 * tel.cost_s / tel.ticks, 3),
-                              "recording": str(run_dir / "recording.rrd")}
+                              "recording": str(tel.path),
+                              "recording_parts": [p.name for p in tel.paths]}
     report = build_report(exp, opts.backend, run_dir, res, extra)
     write_report(report, run_dir / "report.json")
     save_trace(res, run_dir / "trace.npz")
@@ -216,7 +220,11 @@ def run_experiment(exp: Experiment, opts: RunOptions) -> tuple[dict[str, Any], P
         print(summary_table(report))
         print(f"\nrun dir:   {run_dir}")
         rrd = run_dir / "recording.rrd"
-        if rrd.exists():
+        parts = tel.paths if tel is not None else [rrd]
+        if len(parts) > 1:
+            print(f"recording: {rrd} and {len(parts) - 1} more part(s) up to {parts[-1].name}"
+                  f"   (open them together, as one recording: rerun {run_dir}/recording*.rrd)")
+        elif rrd.exists():
             print(f"recording: {rrd}   (open it in the viewer: rerun {rrd})")
         if report["plots"]:
             print("plots:     " + ", ".join(str(run_dir / p) for p in report["plots"]))

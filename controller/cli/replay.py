@@ -29,13 +29,16 @@ def run(args: argparse.Namespace) -> int:
     orig = json.loads(rep_path.read_text()).get("estimation", {})
     same = True
     print(f"{'estimator':10s} {'run RMSE mm':>14s} {'replay RMSE mm':>15s} {'run max mm':>12s}"
-          f" {'replay max mm':>14s}")
+          f" {'replay max mm':>14s} {'run bend mrad':>14s} {'replay bend':>12s}")
     for name, e in out["estimation"].items():
         o = orig.get(name, {})
-        match = o.get("tip_rmse_mm") == e["tip_rmse_mm"] and o.get("tip_max_mm") == e["tip_max_mm"]
+        match = all(o.get(k) == e[k] for k in ("tip_rmse_mm", "tip_max_mm"))
+        # reports from before the bend metric have none to compare
+        match &= "bend_rmse_mrad" not in o or o["bend_rmse_mrad"] == e["bend_rmse_mrad"]
         same &= match
         print(f"{name:10s} {_f(o.get('tip_rmse_mm')):>14s} {_f(e['tip_rmse_mm']):>15s} "
               f"{_f(o.get('tip_max_mm')):>12s} {_f(e['tip_max_mm']):>14s}"
+              f" {_f(o.get('bend_rmse_mrad')):>14s} {_f(e['bend_rmse_mrad']):>12s}"
               f"  {'exact' if match else 'DIFFERS'}")
     print(f"{out['ticks']} ticks replayed; {'reproduced exactly' if same else 'NOT reproduced'}")
     if args.json is not None:

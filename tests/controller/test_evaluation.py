@@ -107,3 +107,47 @@ def test_metrics_do_not_depend_on_the_trace_budget(desc):
     assert big.stats.estimation_block() == small.stats.estimation_block()
     assert big.stats.tracking_block() == small.stats.tracking_block()
     assert big.stats.estimation["paper"].n == 400
+
+
+def _quat(r: np.ndarray) -> tuple[float, float, float, float]:
+    from scipy.spatial.transform import Rotation
+
+    x, y, z, w = Rotation.from_matrix(r).as_quat()
+    return (float(w), float(x), float(y), float(z))
+
+
+def _truth_with_disks(kin: Kinematics, q: np.ndarray, tip_shift=(0.0, 0.0, 0.0)) -> GroundTruth:
+    """A capture whose end disks are the PCC ones of q (other disks unused)."""
+    pos, rot = (np.asarray(x) for x in kin.f_ends(q))  # (3, n), (3, 3n)
+    ends = [j for j, d in enumerate(kin.disks) if d.is_end]
+    disks = [Pose((0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))] * len(kin.disks)
+    for i, j in enumerate(ends):
+        disks[j] = Pose(tuple(pos[:, i]), _quat(rot[:, 3 * i : 3 * i + 3]))
+    p, r = kin.tip(q)
+    return GroundTruth(0.0, Pose(tuple(np.asarray(p) + tip_shift), _quat(r)), tuple(disks))
+
+
+def test_bend_error_and_pcc_floor_against_the_truth_end_disks(desc):
+    kin = Kinematics(desc)
+    q_true = np.array([0.3, 0.2, -0.4, 0.3, 0.5, 0.1])
+    ref: Reference = _Fixed(np.array([0.0, 0.0, 0.4]))
+    ev = Evaluator(kin, ("exact", "off"), ref, "exact", t0=0.0)
+    delta = np.array([0.0, 0.0, 0.003, -0.004, 0.0, 0.0])  # 5 mrad on section 2 only
+    # the truth tip 4 mm away from the PCC tip of its own disks: a non-PCC shape
+    gt = _truth_with_disks(kin, q_true, tip_shift=(0.0, 0.004, 0.0))
+    ev.on_truth(gt, {"exact": q_true, "off": q_true + delta}, True)
+    est = ev.stats.estimation_block()
+    assert est["exact"]["bend_rmse_mrad"] == pytest.approx(0.0, abs=1e-6)
+    # reports round to 1e-4
+    assert est["off"]["bend_rmse_mrad"] == pytest.approx(5.0 / math.sqrt(3.0), abs=1e-4)
+    assert ev.stats.model_block()["pcc_tip_rmse_mm"] == pytest.approx(4.0, abs=1e-4)
+    assert est["exact"]["tip_rmse_mm"] == pytest.approx(4.0, abs=1e-4)
+
+
+def test_captures_without_disks_score_no_bends(desc):
+    kin = Kinematics(desc)
+    ev = Evaluator(kin, ("a",), _Fixed(np.zeros(3)), "a", t0=0.0)
+    p, r = kin.tip(np.zeros(6))
+    ev.on_truth(GroundTruth(0.0, Pose(tuple(p), _quat(r)), ()), {"a": np.zeros(6)}, True)
+    assert ev.stats.estimation_block()["a"]["bend_rmse_mrad"] is None
+    assert ev.stats.model_block()["samples"] == 0

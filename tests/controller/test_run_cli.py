@@ -10,12 +10,15 @@ from pathlib import Path
 
 import pytest
 
+from controller import telemetry
 from controller.cli import main
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_short_run_writes_run_dir(tmp_path):
+def test_short_run_writes_run_dir(tmp_path, monkeypatch, capsys):
+    # .rrd parts of 2 s of run time (600 s by default): calibration from -1 s, then 5 s
+    monkeypatch.setattr(telemetry, "FILE_PART_S", 2.0)
     out = tmp_path / "runs"
     js = tmp_path / "r.json"
     rc = main(["run", "track_circle", "--duration", "5", "--out", str(out), "--json", str(js),
@@ -42,6 +45,23 @@ def test_short_run_writes_run_dir(tmp_path):
     assert rep["duration_s"] == pytest.approx(5.0, abs=0.01)
     assert (run_dir / "config.toml").exists() and (run_dir / "recording.rrd").exists()
     assert "mass_kg = 0.05" in (run_dir / "config.toml").read_text()
+    # the sim's capture holds the disks: every estimator's bends are scored,
+    # and the PCC model's own error beside them
+    for name in ("tendon", "paper", "fused"):
+        assert rep["estimation"][name]["bend_rmse_mrad"] > 0.0
+    assert 0.0 < rep["model"]["pcc_tip_rmse_mm"] < 3.0
+    # the replay reproduces all of it from the raw recording, bends included
+    from controller.replay import replay
+
+    out = replay(run_dir)
+    for name, e in out["estimation"].items():
+        for key in ("tip_rmse_mm", "tip_max_mm", "bend_rmse_mrad"):
+            assert e[key] == rep["estimation"][name][key], (name, key)
+    assert out["model"] == rep["model"]
+    parts = rep["telemetry"]["recording_parts"]
+    assert parts == ["recording.rrd", "recording-001.rrd", "recording-002.rrd"]
+    assert sorted(p.name for p in run_dir.glob("*.rrd")) == sorted(parts)
+    assert f"rerun {run_dir}/recording*.rrd" in capsys.readouterr().out
 
 
 def test_unknown_set_key_is_refused_before_anything_moves(tmp_path, capsys):
