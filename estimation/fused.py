@@ -21,7 +21,7 @@ Measurements of IMU i on end disk i (C_i = D_i E(eps_i) the disk -> IMU
 mounting, D_i the calibrated tilt, R_i(q) the disk's rotation, p_i(q) its
 position, both in the base, f0_i the calibration window's mean reading)::
 
-    gyro_i = C_i R_i^T J_i(q) q_dot + b_i                                  sigma_gyro
+    gyro_i = C_i R_i^T J_i(q) q_dot + b_i             sigma_gyro (+ gyro_scale_noise |gyro_i|)
     acc_i  = C_i R_i^T (a_i(q, q_dot, q_ddot) - g_base) + f0_i + C_i g_base  sigma_acc, robust
 
 with a_i = d^2 p_i / dt^2 the disk's acceleration (see
@@ -120,6 +120,9 @@ class FusedParams:
 
     Attributes:
         sigma_gyro: Gyro noise per sample [rad/s].
+        gyro_scale_noise: Gyro noise proportional to the measured rate, for
+            scale and cross-axis errors (0.5 % and 1.25 % on the ICM-42688-P):
+            sigma^2 = sigma_gyro^2 + (gyro_scale_noise |omega|)^2 [-].
         sigma_acc: Accelerometer noise per sample, model error included [m/s^2].
         sigma_jerk: White-jerk density of the constant-acceleration model,
             per q entry [rad/s^3/sqrt(Hz)].
@@ -152,6 +155,7 @@ class FusedParams:
     """
 
     sigma_gyro: float = 3.0e-3
+    gyro_scale_noise: float = 0.01
     sigma_acc: float = 0.1
     sigma_jerk: float = 20.0
     sigma_bias_walk: float = 2.0e-5
@@ -171,6 +175,7 @@ class FusedParams:
 
     _LIMITS: ClassVar[dict[str, tuple[float, float]]] = {
         "sigma_gyro": (1e-9, 10.0),
+        "gyro_scale_noise": (0.0, 1.0),
         "sigma_acc": (1e-9, 100.0),
         "sigma_jerk": (1e-9, 1e6),
         "sigma_qddot0": (1e-9, 1e4),
@@ -432,7 +437,8 @@ def _triu_of(p: list[list[Any]]) -> ca.SX:
 
 #: Order of the runtime parameter vector of the compiled update.
 _THETA = ("sigma_gyro", "sigma_acc", "sigma_jerk", "sigma_bias_walk", "sigma_tendon_prior",
-          "huber_k", "sigma_acc_norm", "gyro_saturation", "acc_saturation", "sigma_mount_walk")
+          "huber_k", "sigma_acc_norm", "gyro_saturation", "acc_saturation", "sigma_mount_walk",
+          "gyro_scale_noise")
 
 
 def _predict_fn(nq: int, nx: int) -> ca.Function:
@@ -622,8 +628,12 @@ def build_step(kin: Kinematics) -> ca.Function:
     x, p = x_pred, p_pred
     for i in range(n):
         gyro = _block_fn(f"fused_gyro{i}", nx, h_sp, 6 * i, 3, robust=False)
-        x, p, _ = gyro(x, p, x_pred, h, jac, y[6 * i : 6 * i + 3], ok[i], th["sigma_gyro"],
-                       0.0, 1.0)
+        y_g = y[6 * i : 6 * i + 3]
+        # scale and cross-axis errors grow with the rate: without this term a
+        # push's rate burst, which the PCC model cannot follow exactly, drove the
+        # mounting and bias states (push_disturbance: 21 mm after push 4, now 10)
+        s_g = ca.sqrt(th["sigma_gyro"] ** 2 + (th["gyro_scale_noise"] * ca.norm_2(y_g)) ** 2)
+        x, p, _ = gyro(x, p, x_pred, h, jac, y_g, ok[i], s_g, 0.0, 1.0)
     infl = []
     for i in range(n):
         acc = _block_fn(f"fused_acc{i}", nx, h_sp, 6 * i + 3, 3, robust=True)

@@ -83,7 +83,10 @@ def simulate(kin, params, t_end, seed=0, *, q_static=None, freq=(0.05, 0.2), amp
         acc[:, i] = np.einsum("kji,kj->ki", rot[:, i], p_ddot[:, i] - g) @ mounts[i].T
     walk = rng.normal(0, params.sigma_bias_walk * math.sqrt(DT), (steps, n, 3))
     bias = rng.uniform(-bias0, bias0, (n, 3)) + np.cumsum(walk, axis=0)
-    gyro += bias + rng.normal(0, params.sigma_gyro, gyro.shape)
+    # white noise with the filter's model: a floor plus a share of the rate
+    rate = np.linalg.norm(gyro, axis=2, keepdims=True)
+    sd = np.sqrt(params.sigma_gyro**2 + (params.gyro_scale_noise * rate) ** 2)
+    gyro += bias + sd * rng.standard_normal(gyro.shape)
     acc += rng.normal(0, params.sigma_acc, acc.shape)
     valid = rng.random((steps, n)) >= miss_rate
     bad = rng.random((steps, n)) < nan_rate
