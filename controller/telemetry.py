@@ -17,9 +17,15 @@ CasADi function per estimator. Arrow arrays are built directly from fresh
 arrays, so the buffers are reused at once.
 
 Memory: the buffers are bounded (one slow period of data); the file sink keeps
-about 1 kB of index per chunk until it writes the ``.rrd`` footer at
-:meth:`Telemetry.close`, which is why a file-only run sends few chunks (about
-7 a second, ~14 MB over 1800 s).
+an index entry per chunk until it writes the ``.rrd`` footer, which is why a
+file-only run sends few chunks (about 7 a second). That index still grows with
+the run, so the recording is written in parts of ``part_s`` seconds of run time
+(:data:`FILE_PART_S`, or :data:`LIVE_PART_S` with a viewer): ``recording.rrd``,
+then ``recording-001.rrd``, ``recording-002.rrd``... Each part is a complete
+``.rrd`` of the same recording (same recording id, its own copy of the static
+data and the blueprint); opened together (``rerun recording*.rrd``) the viewer
+shows one recording. Closing a part frees its index, so a run of any length
+keeps about one part's worth.
 
 Timeline ``time`` is the reference time [s] given by the control loop (negative
 during calibration and settling). Values are SI unless the entity name says
@@ -77,6 +83,10 @@ _EPS_T = 1e-9  # slack on the shape period against float rounding [s]
 # large chunks (about 7 a second: 1800 s keep ~14 MB); a live viewer gets fresher data.
 FILE_CADENCE_S = (0.5, 8.0)
 LIVE_CADENCE_S = (0.1, 0.4)
+# Run time per .rrd part [s]: closing a part frees the file sink's chunk index, which
+# otherwise grows with the run. About 4000 chunks per part at either cadence.
+FILE_PART_S = 600.0
+LIVE_PART_S = 60.0
 _RAD2DEG = 180.0 / math.pi
 
 #: The entity tree: (path, what is logged there, unit, rate). ``<est>`` is an
@@ -602,6 +612,12 @@ class Telemetry:
     :data:`FILE_CADENCE_S` for a file-only run and :data:`LIVE_CADENCE_S` with
     a viewer. :meth:`close` and :meth:`flush` send everything.
 
+    The file is written in parts of ``part_s`` seconds of run time
+    (:attr:`paths`: ``recording.rrd``, ``recording-001.rrd``, ...), each a
+    complete ``.rrd`` of the same recording with its own static data and
+    blueprint, because the file sink holds an index entry per chunk until a
+    part is closed.
+
     Args:
         run_dir: The run directory (created if missing).
         kin: Kinematics of the robot.
@@ -615,9 +631,12 @@ class Telemetry:
         connect: Stream to a running viewer (loopback URL or port, see
             :func:`loopback_url`), or None.
         name: Application id of the recording.
+        part_s: Run time per ``.rrd`` part [s] (None: :data:`FILE_PART_S`, or
+            :data:`LIVE_PART_S` with a viewer; ``math.inf``: one file).
 
     Attributes:
-        path: The ``.rrd`` file.
+        path: The first ``.rrd`` part (``recording.rrd``).
+        paths: Every part written so far, in order.
         cost_s: Wall time spent inside :meth:`tick` and :meth:`truth` [s].
         ticks: Ticks logged [-].
         truths: Ground-truth samples logged [-].
@@ -634,11 +653,16 @@ class Telemetry:
     def __init__(self, run_dir: Path, kin: Kinematics, estimators: Sequence[str],
                  rate_hz: float = 1000.0, shape_hz: float = 50.0, batch_ticks: int | None = None,
                  spawn: bool = False, connect: str | None = None, name: str = "tdcr",
-                 slow_s: float | None = None) -> None:
+                 slow_s: float | None = None, part_s: float | None = None) -> None:
         for key, v in (("rate_hz", rate_hz), ("shape_hz", shape_hz)):
             if not (math.isfinite(v) and v > 0.0):
                 raise ConfigError("telemetry", key, v, "a finite rate > 0 Hz")
-        cadence = LIVE_CADENCE_S if (spawn or connect is not None) else FILE_CADENCE_S
+        live = spawn or connect is not None
+        cadence = LIVE_CADENCE_S if live else FILE_CADENCE_S
+        if part_s is None:
+            part_s = LIVE_PART_S if live else FILE_PART_S
+        if not (part_s > 0.0):  # also refuses NaN; inf is one file
+            raise ConfigError("telemetry", "part_s", part_s, "a period > 0 s (inf: one file)")
         if batch_ticks is None:
             batch_ticks = max(1, round(cadence[0] * rate_hz))
         if slow_s is None:
@@ -695,18 +719,15 @@ class Telemetry:
         run_dir = Path(run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
         self.path = run_dir / "recording.rrd"
+        self.paths = [self.path]
+        self.part_s = float(part_s)
+        self._part_t0 = 0.0  # run time at which the current part started [s]
         self.stream = rr.RecordingStream(name, recording_id=uuid.uuid4(),
                                          make_default=False, make_thread_default=False)
-        sinks: list[Any] = [rr.FileSink(str(self.path))]
-        if url is not None:
-            sinks.append(rr.GrpcSink(url))
-        self.stream.set_sinks(*sinks)
-        self.stream.send_recording_name(run_dir.name)
+        self.stream.set_sinks(*self._sinks(self.path))
         self.blueprint = default_blueprint(names, self.n_imus)
-        self.stream.send_blueprint(self.blueprint, make_active=True, make_default=True)
-
         self._build_buffers()
-        self._log_static()
+        self._log_header(first=True)
         # Compiled C when a compiler is there (about 3x faster), else CasADi's VM.
         shape_fn, self.shape_native = native(shape_function(kin))
         self._shape = FastFunction(shape_fn)
@@ -771,6 +792,30 @@ class Telemetry:
         # an even share of them, and sends made back to back are cheaper than spread ones.
         self._shares = [self._slow_groups[j::sb] for j in range(sb)]
         self._batches = 0
+
+    def _sinks(self, path: Path) -> list[Any]:
+        sinks: list[Any] = [rr.FileSink(str(path))]
+        if self.url is not None:
+            sinks.append(rr.GrpcSink(self.url))
+        return sinks
+
+    def _log_header(self, first: bool) -> None:
+        """What every part starts with: the recording's name, the blueprint, static data."""
+        self.stream.send_recording_name(self.path.parent.name)
+        # Later parts only offer it as the default: a live viewer keeps its current layout.
+        self.stream.send_blueprint(self.blueprint, make_active=first, make_default=True)
+        self._log_static()
+
+    def _next_part(self) -> None:
+        """Send every buffer, close this part (rerun writes its footer), open the next."""
+        self._flush_all()
+        p = self.path
+        path = p.with_name(f"{p.stem}-{len(self.paths):03d}{p.suffix}")
+        # set_sinks drops the old sinks after what was sent to them is written.
+        self.stream.set_sinks(*self._sinks(path))
+        self.paths.append(path)
+        self._part_t0 = self._last_t
+        self._log_header(first=False)
 
     def _log_static(self) -> None:
         s = self.stream
@@ -873,6 +918,8 @@ class Telemetry:
         if qp_status != self._qp_status:
             self._status_change(t, float(qp_status))
         self._last_t = t
+        if not self.ticks:
+            self._part_t0 = t  # the first part starts at the first tick
         self._tip_ref = None if tip_ref is None else tip_ref.tolist()
         if imu:
             newest = imu[-1][1]
@@ -899,6 +946,8 @@ class Telemetry:
         self.ticks += 1
         if len(g.t) == g.capacity:
             self._batch()
+            if t - self._part_t0 >= self.part_s:
+                self._next_part()
         self.cost_s += time.perf_counter() - c0
 
     def _status_change(self, t: float, status: float) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import re
@@ -236,6 +237,57 @@ def test_file_cadence_sends_few_chunks(kin, tmp_path):
     assert rows["/motors"] == 16000 and rows["/imu/0/gyro"] == 16000
 
 
+def _verify(paths: list[Path]) -> None:
+    exe = shutil.which("rerun", path=str(Path(sys.executable).parent))
+    if exe is None:
+        pytest.skip("the rerun CLI is not installed next to python")
+    out = subprocess.run([exe, "rrd", "verify", *map(str, paths)], capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_a_long_run_is_written_in_parts_that_each_verify(kin, tmp_path, recorded):
+    # The file sink holds an index entry per chunk until a part is closed: a long run is
+    # split so that memory stays flat. Same session as `recorded`, in parts of 1.25 s.
+    tel = session(kin, tmp_path, 3000, batch_ticks=100, slow_s=0.4, part_s=1.25)
+    assert [p.name for p in tel.paths] == ["recording.rrd", "recording-001.rrd",
+                                           "recording-002.rrd"]
+    assert tel.path == tel.paths[0]
+    _verify(tel.paths)
+    # One recording across the parts, each with its own static data and blueprint.
+    ids = set()
+    for p in tel.paths:
+        reader = RrdReader(p)
+        ids |= {e.recording_id for e in reader.recordings()}
+        assert len(reader.blueprints()) == 1
+        statics = {c.entity_path for c in chunks(p) if c.is_static}
+        assert {"/world", "/world/robot", "/errors/tip_mm/paper", "/motors"} <= statics
+    assert len(ids) == 1
+    # Every row exactly once: the parts add up to the unsplit recording, entity by entity.
+    total: dict[str, int] = {}
+    for p in tel.paths:
+        for k, v in rows_by_entity(p).items():
+            total[k] = total.get(k, 0) + v
+    assert total == rows_by_entity(recorded.path)
+    # Consecutive in run time: a part ends where the next begins (splits at 0.8 s, 2.1 s).
+    spans = [column(p, "/motors", "Scalars:scalars")[0] for p in tel.paths]
+    assert [len(t) for t in spans] == [1300, 1300, 400]
+    for a, b in itertools.pairwise(spans):
+        assert a.max() < b.min()
+
+
+def test_part_length_defaults_and_one_file(kin, tmp_path):
+    tel = Telemetry(tmp_path / "a", kin, ESTS)
+    assert tel.part_s == T.FILE_PART_S
+    tel.close()
+    tel = session(kin, tmp_path / "b", 2000, part_s=math.inf)
+    assert [p.name for p in tel.paths] == ["recording.rrd"]
+    assert T.LIVE_PART_S < T.FILE_PART_S
+    for bad in (0.0, -1.0, math.nan):
+        with pytest.raises(ConfigError, match="part_s"):
+            Telemetry(tmp_path / "c", kin, ESTS, part_s=bad)
+
+
 def test_shapes_are_at_most_shape_hz(recorded):
     for src in (*ESTS, "truth"):
         t, _ = column(recorded.path, f"/world/robot/{src}", "Points3D:positions")
@@ -443,6 +495,11 @@ def test_connect_streams_to_a_local_server_and_still_writes_the_file(kin, tmp_pa
         assert tel.url == f"rerun+http://127.0.0.1:{port}/proxy"
         assert tel.link_error == ""
         assert rows_by_entity(tel.path)["/motors"] == 300
+        # A new part re-opens the viewer link beside the next file.
+        tel = session(kin, tmp_path / "parts", 500, connect=str(port), part_s=0.25)
+        assert len(tel.paths) == 2 and tel.link_error == ""
+        assert [rows_by_entity(p)["/motors"] for p in tel.paths] == [300, 200]
+        _verify(tel.paths)
     finally:
         os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=10)
