@@ -40,6 +40,7 @@ motion; :meth:`MotorSmoother.lag_summary` reports it with the position error.
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
@@ -96,13 +97,16 @@ class MotorSmoother:
         lag_window: Length of one lag-estimation window [s].
         min_speed: RMS target speed below which a window gives no lag
             estimate (the lag is unobservable at rest) [rad/s].
+        keep_windows: Most recent lag windows kept in :attr:`windows` [-]
+            (the summary covers every window).
 
     Attributes:
         position: Smoothed setpoint (n,) [rad], updated in place each tick.
         ticks: Updates since construction [-].
         t: Smoother time, ticks times dt [s].
         rejected: Targets refused as not finite (the last one was kept) [-].
-        windows: Lag estimates, one per window with motion.
+        windows: The latest ``keep_windows`` lag estimates, one per window with
+            motion (bounded: a long run keeps constant memory).
     """
 
     def __init__(
@@ -118,6 +122,7 @@ class MotorSmoother:
         brake: float = 0.5,
         lag_window: float = 0.5,
         min_speed: float = 0.02,
+        keep_windows: int = 256,
     ) -> None:
         src = "MotorSmoother"
         if not (isinstance(n_motors, int) and n_motors >= 1):
@@ -132,6 +137,8 @@ class MotorSmoother:
             raise ConfigError(src, "brake", brake, "in (0, 1]")
         if not (math.isfinite(lag_window) and lag_window >= dt):
             raise ConfigError(src, "lag_window", lag_window, f">= dt = {dt} [s]")
+        if not (isinstance(keep_windows, int) and keep_windows >= 1):
+            raise ConfigError(src, "keep_windows", keep_windows, "an integer >= 1")
         n = n_motors
         self.n = n
         self.dt = float(dt)
@@ -167,7 +174,10 @@ class MotorSmoother:
         self._window_ticks = max(1, round(lag_window / self.dt))
         self._min_vv = min_speed**2 * n * self._window_ticks
         self._k = 0
-        self.windows: list[LagWindow] = []
+        self.windows: deque[LagWindow] = deque(maxlen=keep_windows)
+        self._lag_n = 0  # every window's lag, summed and maxed (windows keeps the latest)
+        self._lag_sum = 0.0
+        self._lag_max = -math.inf
         self._fresh = True
         self.reset(p0)
         self._post.args[3][:] = 0.0
@@ -324,8 +334,11 @@ class MotorSmoother:
         if self._k >= self._window_ticks:
             sev, svv, see = acc[0], acc[1], acc[2]
             if svv >= self._min_vv:
-                self.windows.append(LagWindow(
-                    self.t, float(sev / svv), math.sqrt(see / (self._k * self.n))))
+                lag = float(sev / svv)
+                self.windows.append(LagWindow(self.t, lag, math.sqrt(see / (self._k * self.n))))
+                self._lag_n += 1
+                self._lag_sum += lag
+                self._lag_max = max(self._lag_max, lag)
             acc[0:3] = 0.0
             self._k = 0
 
@@ -364,13 +377,13 @@ class MotorSmoother:
             ``error_max_rad`` of target - smoothed over every tick, and the
             ``rejected`` target count.
         """
-        lags = np.array([w.lag for w in self.windows])
+        n = self._lag_n
         acc = self._post.args[3]
         ticks = self.ticks
         return {
-            "lag_mean_s": float(lags.mean()) if lags.size else math.nan,
-            "lag_max_s": float(lags.max()) if lags.size else math.nan,
-            "windows": int(lags.size),
+            "lag_mean_s": self._lag_sum / n if n else math.nan,
+            "lag_max_s": self._lag_max if n else math.nan,
+            "windows": n,
             "error_rms_rad": math.sqrt(acc[4] / (ticks * self.n)) if ticks else math.nan,
             "error_max_rad": float(acc[3]),
             "rejected": self.rejected,

@@ -147,6 +147,32 @@ def test_lag_estimate_is_the_windowed_least_squares_fit():
     assert s["error_max_rad"] == pytest.approx(np.abs(e).max())
 
 
+def test_lag_windows_kept_are_bounded_and_the_summary_covers_every_window():
+    """A long run keeps only the latest windows (constant memory); the summary is over all."""
+    amp = np.array([0.8, -0.5, 0.3])
+    w = 2 * np.pi * 0.7
+    window = 20
+    keep = 16
+    sm = MotorSmoother(3, DT, VMAX, AMAX, JMAX, initial_position=np.zeros(3),
+                       lag_window=window * DT, keep_windows=keep)
+    full = MotorSmoother(3, DT, VMAX, AMAX, JMAX, initial_position=np.zeros(3),
+                         lag_window=window * DT, keep_windows=10_000)
+    n = 4000
+    for k in range(n):
+        p, v, _ = _sine(amp, w, k * DT)
+        sm.update(p, v, np.zeros(3))
+        full.update(p, v, np.zeros(3))
+    assert len(full.windows) > 10 * keep  # the reference kept every window
+    assert list(sm.windows) == list(full.windows)[-keep:]
+    s, f = sm.lag_summary(), full.lag_summary()
+    assert s["windows"] == len(full.windows)
+    assert s["lag_mean_s"] == pytest.approx(np.mean([x.lag for x in full.windows]), rel=1e-12)
+    assert s["lag_max_s"] == max(x.lag for x in full.windows)
+    assert s == f
+    with pytest.raises(ConfigError, match="keep_windows"):
+        MotorSmoother(3, DT, VMAX, AMAX, JMAX, keep_windows=0)
+
+
 def test_lag_is_small_with_feed_forward_and_matches_a_delay_fit():
     """A reachable stream with velocity (and finite-difference acceleration) feed-forward
     is followed with almost no lag once the start-up transient is over; the estimate
