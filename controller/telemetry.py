@@ -20,8 +20,9 @@ Memory: the buffers are bounded (one slow period of data); the file sink keeps
 an index entry per chunk until it writes the ``.rrd`` footer, which is why a
 file-only run sends few chunks (about 7 a second). That index still grows with
 the run, so the recording is written in parts of ``part_s`` seconds of run time
-(:data:`FILE_PART_S`, or :data:`LIVE_PART_S` with a viewer): ``recording.rrd``,
-then ``recording-001.rrd``, ``recording-002.rrd``... Each part is a complete
+(:data:`FILE_PART_S`, or :data:`LIVE_PART_S` with a viewer): ``recording.rrd``
+up to reference time ``part_s`` (calibration included), then
+``recording-001.rrd`` up to ``2 part_s``, ``recording-002.rrd``... Each part is a complete
 ``.rrd`` of the same recording (same recording id, its own copy of the static
 data and the blueprint); opened together (``rerun recording*.rrd``) the viewer
 shows one recording. Closing a part frees its index, so a run of any length
@@ -612,8 +613,9 @@ class Telemetry:
     :data:`FILE_CADENCE_S` for a file-only run and :data:`LIVE_CADENCE_S` with
     a viewer. :meth:`close` and :meth:`flush` send everything.
 
-    The file is written in parts of ``part_s`` seconds of run time
-    (:attr:`paths`: ``recording.rrd``, ``recording-001.rrd``, ...), each a
+    The file is written in parts of ``part_s`` seconds of run time, split at
+    the multiples of ``part_s`` of the ``t`` given to :meth:`tick` (:attr:`paths`:
+    ``recording.rrd``, ``recording-001.rrd``, ...), each a
     complete ``.rrd`` of the same recording with its own static data and
     blueprint, because the file sink holds an index entry per chunk until a
     part is closed.
@@ -721,7 +723,7 @@ class Telemetry:
         self.path = run_dir / "recording.rrd"
         self.paths = [self.path]
         self.part_s = float(part_s)
-        self._part_t0 = 0.0  # run time at which the current part started [s]
+        self._split_t = math.inf  # a tick after this time [s] starts the next part
         self.stream = rr.RecordingStream(name, recording_id=uuid.uuid4(),
                                          make_default=False, make_thread_default=False)
         self.stream.set_sinks(*self._sinks(self.path))
@@ -806,15 +808,24 @@ class Telemetry:
         self.stream.send_blueprint(self.blueprint, make_active=first, make_default=True)
         self._log_static()
 
-    def _next_part(self) -> None:
-        """Send every buffer, close this part (rerun writes its footer), open the next."""
+    def _part_end(self, t: float) -> float:
+        """Where the part holding a tick at ``t`` ends: the next multiple of part_s [s]."""
+        return self.part_s * (math.floor(max(t, 0.0) / self.part_s) + 1.0) + _EPS_T
+
+    def _next_part(self, t: float) -> None:
+        """Send every buffer, close this part (rerun writes its footer), open the next.
+
+        Called with the first tick past the part's end, before it is recorded: a
+        part holds every tick up to its end, and a run that ends on a boundary
+        opens no empty part.
+        """
         self._flush_all()
         p = self.path
         path = p.with_name(f"{p.stem}-{len(self.paths):03d}{p.suffix}")
         # set_sinks drops the old sinks after what was sent to them is written.
         self.stream.set_sinks(*self._sinks(path))
         self.paths.append(path)
-        self._part_t0 = self._last_t
+        self._split_t = self._part_end(t)
         self._log_header(first=False)
 
     def _log_static(self) -> None:
@@ -908,6 +919,10 @@ class Telemetry:
         c0 = time.perf_counter()
         if self._closed:
             raise DataError("telemetry: tick() after close()")
+        if t > self._split_t:
+            self._next_part(t)
+        elif not self.ticks:
+            self._split_t = self._part_end(t)
         g = self._g_tick
         g.t.append(t)
         v = g.v
@@ -918,8 +933,6 @@ class Telemetry:
         if qp_status != self._qp_status:
             self._status_change(t, float(qp_status))
         self._last_t = t
-        if not self.ticks:
-            self._part_t0 = t  # the first part starts at the first tick
         self._tip_ref = None if tip_ref is None else tip_ref.tolist()
         if imu:
             newest = imu[-1][1]
@@ -946,8 +959,6 @@ class Telemetry:
         self.ticks += 1
         if len(g.t) == g.capacity:
             self._batch()
-            if t - self._part_t0 >= self.part_s:
-                self._next_part()
         self.cost_s += time.perf_counter() - c0
 
     def _status_change(self, t: float, status: float) -> None:

@@ -248,8 +248,9 @@ def _verify(paths: list[Path]) -> None:
 
 def test_a_long_run_is_written_in_parts_that_each_verify(kin, tmp_path, recorded):
     # The file sink holds an index entry per chunk until a part is closed: a long run is
-    # split so that memory stays flat. Same session as `recorded`, in parts of 1.25 s.
-    tel = session(kin, tmp_path, 3000, batch_ticks=100, slow_s=0.4, part_s=1.25)
+    # split so that memory stays flat. Same session as `recorded` (t from -0.5 s to 2.499 s),
+    # in parts of 1 s: up to t = 1 s, up to 2 s, and the rest.
+    tel = session(kin, tmp_path, 3000, batch_ticks=100, slow_s=0.4, part_s=1.0)
     assert [p.name for p in tel.paths] == ["recording.rrd", "recording-001.rrd",
                                            "recording-002.rrd"]
     assert tel.path == tel.paths[0]
@@ -269,11 +270,23 @@ def test_a_long_run_is_written_in_parts_that_each_verify(kin, tmp_path, recorded
         for k, v in rows_by_entity(p).items():
             total[k] = total.get(k, 0) + v
     assert total == rows_by_entity(recorded.path)
-    # Consecutive in run time: a part ends where the next begins (splits at 0.8 s, 2.1 s).
+    # Split at the multiples of part_s: every tick up to a boundary is in the part before.
     spans = [column(p, "/motors", "Scalars:scalars")[0] for p in tel.paths]
-    assert [len(t) for t in spans] == [1300, 1300, 400]
+    assert [len(t) for t in spans] == [1501, 1000, 499]
+    assert [t.max() for t in spans[:2]] == pytest.approx([1.0, 2.0])
     for a, b in itertools.pairwise(spans):
         assert a.max() < b.min()
+    for p in tel.paths[1:]:  # the truth (mocap) too
+        assert column(p, "/attitude/roll_deg/truth", "Scalars:scalars")[0].min() > 0.999
+
+
+def test_a_run_ending_on_a_part_boundary_opens_no_empty_part(kin, tmp_path):
+    tel = session(kin, tmp_path, 1001, t0=0.0, part_s=0.5)  # the last tick is at t = 1 s
+    assert [p.name for p in tel.paths] == ["recording.rrd", "recording-001.rrd"]
+    assert [rows_by_entity(p)["/motors"] for p in tel.paths] == [501, 500]
+    # calibration (t < 0) is in the first part, whatever its length: -3 s to 0.399 s
+    tel = session(kin, tmp_path / "neg", 3400, t0=-3.0, part_s=0.5)
+    assert len(tel.paths) == 1
 
 
 def test_part_length_defaults_and_one_file(kin, tmp_path):
@@ -496,9 +509,9 @@ def test_connect_streams_to_a_local_server_and_still_writes_the_file(kin, tmp_pa
         assert tel.link_error == ""
         assert rows_by_entity(tel.path)["/motors"] == 300
         # A new part re-opens the viewer link beside the next file.
-        tel = session(kin, tmp_path / "parts", 500, connect=str(port), part_s=0.25)
+        tel = session(kin, tmp_path / "parts", 500, t0=0.0, connect=str(port), part_s=0.25)
         assert len(tel.paths) == 2 and tel.link_error == ""
-        assert [rows_by_entity(p)["/motors"] for p in tel.paths] == [300, 200]
+        assert [rows_by_entity(p)["/motors"] for p in tel.paths] == [251, 249]
         _verify(tel.paths)
     finally:
         os.killpg(server.pid, signal.SIGTERM)
