@@ -50,9 +50,7 @@ class RunOptions:
         baud: Baud rate (``serial`` backend).
         progress: Show a progress bar.
         quiet: Print no summary.
-        telemetry: Write the rerun recording (``recording.rrd``, and
-            ``recording-001.rrd``... for runs longer than one part, see
-            :data:`controller.telemetry.FILE_PART_S`).
+        telemetry: Write the rerun recording (``recording.rrd``).
         spawn: Also open a rerun viewer (bound to localhost).
         connect: Also stream to a running viewer at this URL or port.
     """
@@ -204,8 +202,11 @@ def run_experiment(exp: Experiment, opts: RunOptions) -> tuple[dict[str, Any], P
     extra: dict[str, Any] = {}
     if tel is not None and tel.ticks:
         extra["telemetry"] = {"us_per_tick": round(1e6 * tel.cost_s / tel.ticks, 3),
-                              "recording": str(tel.path),
-                              "recording_parts": [p.name for p in tel.paths]}
+                              "recording": str(tel.path)}
+        if tel.footer_error:
+            extra["telemetry"]["footer_error"] = tel.footer_error
+            print(f"warning: {tel.path} has no footer ({tel.footer_error}); the viewer opens "
+                  f"it, 'rerun rrd migrate {tel.path}' adds it", file=sys.stderr)
     report = build_report(exp, opts.backend, run_dir, res, extra)
     write_report(report, run_dir / "report.json")
     save_trace(res, run_dir / "trace.npz")
@@ -220,11 +221,7 @@ def run_experiment(exp: Experiment, opts: RunOptions) -> tuple[dict[str, Any], P
         print(summary_table(report))
         print(f"\nrun dir:   {run_dir}")
         rrd = run_dir / "recording.rrd"
-        parts = tel.paths if tel is not None else [rrd]
-        if len(parts) > 1:
-            print(f"recording: {rrd} and {len(parts) - 1} more part(s) up to {parts[-1].name}"
-                  f"   (open them together, as one recording: rerun {run_dir}/recording*.rrd)")
-        elif rrd.exists():
+        if rrd.exists():
             print(f"recording: {rrd}   (open it in the viewer: rerun {rrd})")
         if report["plots"]:
             print("plots:     " + ", ".join(str(run_dir / p) for p in report["plots"]))

@@ -16,17 +16,14 @@ viewer). Shapes are computed at no more than ``shape_hz`` by one compiled
 CasADi function per estimator. Arrow arrays are built directly from fresh
 arrays, so the buffers are reused at once.
 
-Memory: the buffers are bounded (one slow period of data); the file sink keeps
-an index entry per chunk until it writes the ``.rrd`` footer, which is why a
-file-only run sends few chunks (about 7 a second). That index still grows with
-the run, so the recording is written in parts of ``part_s`` seconds of run time
-(:data:`FILE_PART_S`, or :data:`LIVE_PART_S` with a viewer): ``recording.rrd``
-up to reference time ``part_s`` (calibration included), then
-``recording-001.rrd`` up to ``2 part_s``, ``recording-002.rrd``... Each part is a complete
-``.rrd`` of the same recording (same recording id, its own copy of the static
-data and the blueprint); opened together (``rerun recording*.rrd``) the viewer
-shows one recording. Closing a part frees its index, so a run of any length
-keeps about one part's worth.
+Memory: the buffers are bounded (one slow period of data). A file sink that
+writes the ``.rrd`` footer (the manifest ``rerun rrd verify`` needs) keeps an
+index entry of about 2.5 kB per chunk until the file is closed: about 18 MB per
+1000 s of run at the file cadence. So the run writes the file without the
+footer (``FileSink(write_footer=False)``: constant memory) and :meth:`Telemetry.close`
+adds it afterwards with ``rerun rrd migrate`` in a child process (a few seconds
+for the ~0.8 GB of an 1800 s run). Until then, or if that fails, the viewer
+still opens the file; ``rerun rrd verify`` refuses it.
 
 Timeline ``time`` is the reference time [s] given by the control loop (negative
 during calibration and settling). Values are SI unless the entity name says
@@ -57,9 +54,12 @@ from urllib.parse import urlsplit
 import casadi as ca
 import numpy as np
 import pyarrow as pa
-import rerun as rr
-import rerun.blueprint as rrb
 from numpy.typing import NDArray
+
+# rerun warns about every FileSink without a footer; close() adds it (set before the import)
+os.environ.setdefault("RUST_LOG", "warn,re_log_encoding::rrd::file_sink=error")
+import rerun as rr  # noqa: E402
+import rerun.blueprint as rrb  # noqa: E402
 
 from estimation.compiled import FastFunction
 from estimation.imu_ekf import native
@@ -79,15 +79,11 @@ TRAIL_S = 2.0  # trail length behind each tip [s]
 TRAIL_HZ = 15.0  # largest rate of trail points [Hz]
 _EPS_T = 1e-9  # slack on the shape period against float rounding [s]
 # Send cadence [s]: (batch: motors and timing, slow: everything else, a whole number of
-# batches). Every chunk sent costs tens of microseconds, and the file sink keeps about 1 kB
-# of index per chunk until it writes the .rrd footer at close, so a file-only run sends few,
-# large chunks (about 7 a second: 1800 s keep ~14 MB); a live viewer gets fresher data.
+# batches). Every chunk sent costs tens of microseconds, so a file-only run sends few,
+# large chunks (about 7 a second); a live viewer gets fresher data.
 FILE_CADENCE_S = (0.5, 8.0)
 LIVE_CADENCE_S = (0.1, 0.4)
-# Run time per .rrd part [s]: closing a part frees the file sink's chunk index, which
-# otherwise grows with the run. About 4000 chunks per part at either cadence.
-FILE_PART_S = 600.0
-LIVE_PART_S = 60.0
+FOOTER_TIMEOUT_S = 600.0  # longest wait for `rerun rrd migrate` to add the footer [s]
 _RAD2DEG = 180.0 / math.pi
 
 #: The entity tree: (path, what is logged there, unit, rate). ``<est>`` is an
@@ -600,25 +596,62 @@ def _rotation_to_up(g: tuple[float, float, float]) -> tuple[list[float], float]:
     return list(axis / s), math.atan2(s, c)
 
 
+def add_footer(path: Path, timeout_s: float = FOOTER_TIMEOUT_S) -> str:
+    """Give an ``.rrd`` written without a footer its footer, in place.
+
+    ``rerun rrd migrate`` rewrites the file with its manifest (footer) in a
+    child process, keeping the old one as ``<stem>.backup.rrd``, which is
+    removed once the new file is in place. Data are unchanged (``rerun rrd
+    compare`` finds both equal).
+
+    Args:
+        path: The ``.rrd`` file.
+        timeout_s: Longest wait [s].
+
+    Returns:
+        "" on success, else why not (the file is then left as it was: the
+        viewer opens it, ``rerun rrd verify`` refuses it).
+    """
+    try:
+        exe = _viewer_executable()
+    except ConfigError as exc:
+        return str(exc)
+    backup = path.with_name(f"{path.stem}.backup{path.suffix}")
+    why = "interrupted"
+    try:
+        res = subprocess.run([exe, "rrd", "migrate", str(path)], stdin=subprocess.DEVNULL,
+                             capture_output=True, text=True, timeout=timeout_s)
+        if res.returncode == 0:
+            why = ""
+        else:
+            tail = (res.stderr or res.stdout).strip().splitlines()[-1:] or ["no output"]
+            why = f"rerun rrd migrate {path} exited with {res.returncode}: {tail[0]}"
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        why = f"rerun rrd migrate {path}: {exc}"
+    finally:
+        if backup.exists():
+            if why:  # keep the recording as it was written, not a half-migrated one
+                backup.replace(path)
+            else:
+                backup.unlink()
+    return why
+
+
 # Telemetry -----------------------------------------------------------------------------------
 class Telemetry:
     """Everything a run shows in the rerun viewer, written to ``run_dir/recording.rrd``.
 
     Two cadences keep the number of rerun chunks low (each costs tens of
-    microseconds whatever its size, and about 1 kB of footer index held by
-    the file sink until :meth:`close`): the motors and the timing are sent
+    microseconds whatever its size): the motors and the timing are sent
     every ``batch_ticks`` ticks; everything else (raw IMU, errors, attitude,
     shapes and tips, the command) every ``slow_batches`` batches (about
     ``slow_s``), an even share of it with each batch. The defaults are
     :data:`FILE_CADENCE_S` for a file-only run and :data:`LIVE_CADENCE_S` with
     a viewer. :meth:`close` and :meth:`flush` send everything.
 
-    The file is written in parts of ``part_s`` seconds of run time, split at
-    the multiples of ``part_s`` of the ``t`` given to :meth:`tick` (:attr:`paths`:
-    ``recording.rrd``, ``recording-001.rrd``, ...), each a
-    complete ``.rrd`` of the same recording with its own static data and
-    blueprint, because the file sink holds an index entry per chunk until a
-    part is closed.
+    The file is written without its footer, which would keep an index entry
+    per chunk in memory for the whole run; :meth:`close` adds the footer with
+    ``rerun rrd migrate`` (:attr:`footer_error` says why if it could not).
 
     Args:
         run_dir: The run directory (created if missing).
@@ -633,12 +666,11 @@ class Telemetry:
         connect: Stream to a running viewer (loopback URL or port, see
             :func:`loopback_url`), or None.
         name: Application id of the recording.
-        part_s: Run time per ``.rrd`` part [s] (None: :data:`FILE_PART_S`, or
-            :data:`LIVE_PART_S` with a viewer; ``math.inf``: one file).
 
     Attributes:
-        path: The first ``.rrd`` part (``recording.rrd``).
-        paths: Every part written so far, in order.
+        path: The ``.rrd`` file.
+        footer_error: Why the footer could not be added at close ("" if it was,
+            or before close).
         cost_s: Wall time spent inside :meth:`tick` and :meth:`truth` [s].
         ticks: Ticks logged [-].
         truths: Ground-truth samples logged [-].
@@ -655,16 +687,11 @@ class Telemetry:
     def __init__(self, run_dir: Path, kin: Kinematics, estimators: Sequence[str],
                  rate_hz: float = 1000.0, shape_hz: float = 50.0, batch_ticks: int | None = None,
                  spawn: bool = False, connect: str | None = None, name: str = "tdcr",
-                 slow_s: float | None = None, part_s: float | None = None) -> None:
+                 slow_s: float | None = None) -> None:
         for key, v in (("rate_hz", rate_hz), ("shape_hz", shape_hz)):
             if not (math.isfinite(v) and v > 0.0):
                 raise ConfigError("telemetry", key, v, "a finite rate > 0 Hz")
-        live = spawn or connect is not None
-        cadence = LIVE_CADENCE_S if live else FILE_CADENCE_S
-        if part_s is None:
-            part_s = LIVE_PART_S if live else FILE_PART_S
-        if not (part_s > 0.0):  # also refuses NaN; inf is one file
-            raise ConfigError("telemetry", "part_s", part_s, "a period > 0 s (inf: one file)")
+        cadence = LIVE_CADENCE_S if (spawn or connect is not None) else FILE_CADENCE_S
         if batch_ticks is None:
             batch_ticks = max(1, round(cadence[0] * rate_hz))
         if slow_s is None:
@@ -721,15 +748,20 @@ class Telemetry:
         run_dir = Path(run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
         self.path = run_dir / "recording.rrd"
-        self.paths = [self.path]
-        self.part_s = float(part_s)
-        self._split_t = math.inf  # a tick after this time [s] starts the next part
+        self.footer_error = ""
         self.stream = rr.RecordingStream(name, recording_id=uuid.uuid4(),
                                          make_default=False, make_thread_default=False)
-        self.stream.set_sinks(*self._sinks(self.path))
+        # No footer while running: its index would grow by a few kB per chunk (close adds it).
+        sinks: list[Any] = [rr.FileSink(str(self.path), write_footer=False)]
+        if url is not None:
+            sinks.append(rr.GrpcSink(url))
+        self.stream.set_sinks(*sinks)
+        self.stream.send_recording_name(run_dir.name)
         self.blueprint = default_blueprint(names, self.n_imus)
+        self.stream.send_blueprint(self.blueprint, make_active=True, make_default=True)
+
         self._build_buffers()
-        self._log_header(first=True)
+        self._log_static()
         # Compiled C when a compiler is there (about 3x faster), else CasADi's VM.
         shape_fn, self.shape_native = native(shape_function(kin))
         self._shape = FastFunction(shape_fn)
@@ -794,39 +826,6 @@ class Telemetry:
         # an even share of them, and sends made back to back are cheaper than spread ones.
         self._shares = [self._slow_groups[j::sb] for j in range(sb)]
         self._batches = 0
-
-    def _sinks(self, path: Path) -> list[Any]:
-        sinks: list[Any] = [rr.FileSink(str(path))]
-        if self.url is not None:
-            sinks.append(rr.GrpcSink(self.url))
-        return sinks
-
-    def _log_header(self, first: bool) -> None:
-        """What every part starts with: the recording's name, the blueprint, static data."""
-        self.stream.send_recording_name(self.path.parent.name)
-        # Later parts only offer it as the default: a live viewer keeps its current layout.
-        self.stream.send_blueprint(self.blueprint, make_active=first, make_default=True)
-        self._log_static()
-
-    def _part_end(self, t: float) -> float:
-        """Where the part holding a tick at ``t`` ends: the next multiple of part_s [s]."""
-        return self.part_s * (math.floor(max(t, 0.0) / self.part_s) + 1.0) + _EPS_T
-
-    def _next_part(self, t: float) -> None:
-        """Send every buffer, close this part (rerun writes its footer), open the next.
-
-        Called with the first tick past the part's end, before it is recorded: a
-        part holds every tick up to its end, and a run that ends on a boundary
-        opens no empty part.
-        """
-        self._flush_all()
-        p = self.path
-        path = p.with_name(f"{p.stem}-{len(self.paths):03d}{p.suffix}")
-        # set_sinks drops the old sinks after what was sent to them is written.
-        self.stream.set_sinks(*self._sinks(path))
-        self.paths.append(path)
-        self._split_t = self._part_end(t)
-        self._log_header(first=False)
 
     def _log_static(self) -> None:
         s = self.stream
@@ -919,10 +918,6 @@ class Telemetry:
         c0 = time.perf_counter()
         if self._closed:
             raise DataError("telemetry: tick() after close()")
-        if t > self._split_t:
-            self._next_part(t)
-        elif not self.ticks:
-            self._split_t = self._part_end(t)
         g = self._g_tick
         g.t.append(t)
         v = g.v
@@ -1124,6 +1119,8 @@ class Telemetry:
         """Send every buffer, finish the file and drop the viewer link; idempotent.
 
         Everything logged before the call is kept (this is also the Ctrl-C path).
+        The file then gets its footer (:func:`add_footer`, a child process: a
+        few seconds for a long run).
 
         Args:
             timeout_s: Longest wait for the sinks to drain [s].
@@ -1138,7 +1135,8 @@ class Telemetry:
                 self.stream.flush(timeout_sec=timeout_s)
             except RuntimeError as exc:  # a live viewer went away; the file sink is complete
                 self.link_error = str(exc)
-            self.stream.disconnect()  # closes the file sink: the .rrd gets its footer
+            self.stream.disconnect()  # closes the file sink
+            self.footer_error = add_footer(self.path, timeout_s=FOOTER_TIMEOUT_S)
 
     @property
     def us_per_tick(self) -> float:

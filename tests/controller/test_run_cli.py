@@ -10,15 +10,12 @@ from pathlib import Path
 
 import pytest
 
-from controller import telemetry
 from controller.cli import main
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_short_run_writes_run_dir(tmp_path, monkeypatch, capsys):
-    # .rrd parts of 2 s of run time (600 s by default): calibration from -1 s, then 5 s
-    monkeypatch.setattr(telemetry, "FILE_PART_S", 2.0)
+def test_short_run_writes_run_dir(tmp_path, capsys):
     out = tmp_path / "runs"
     js = tmp_path / "r.json"
     rc = main(["run", "track_circle", "--duration", "5", "--out", str(out), "--json", str(js),
@@ -58,10 +55,10 @@ def test_short_run_writes_run_dir(tmp_path, monkeypatch, capsys):
         for key in ("tip_rmse_mm", "tip_max_mm", "bend_rmse_mrad"):
             assert e[key] == rep["estimation"][name][key], (name, key)
     assert out["model"] == rep["model"]
-    parts = rep["telemetry"]["recording_parts"]
-    assert parts == ["recording.rrd", "recording-001.rrd", "recording-002.rrd"]
-    assert sorted(p.name for p in run_dir.glob("*.rrd")) == sorted(parts)
-    assert f"rerun {run_dir}/recording*.rrd" in capsys.readouterr().out
+    # one .rrd, given its footer at the end (no footer_error, no backup left)
+    assert "footer_error" not in rep["telemetry"]
+    assert [p.name for p in run_dir.glob("*.rrd")] == ["recording.rrd"]
+    assert f"rerun {run_dir / 'recording.rrd'}" in capsys.readouterr().out
 
 
 def test_unknown_set_key_is_refused_before_anything_moves(tmp_path, capsys):

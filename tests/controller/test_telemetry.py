@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
 import math
 import os
 import re
@@ -246,59 +245,41 @@ def _verify(paths: list[Path]) -> None:
     assert out.returncode == 0, out.stdout + out.stderr
 
 
-def test_a_long_run_is_written_in_parts_that_each_verify(kin, tmp_path, recorded):
-    # The file sink holds an index entry per chunk until a part is closed: a long run is
-    # split so that memory stays flat. Same session as `recorded` (t from -0.5 s to 2.499 s),
-    # in parts of 1 s: up to t = 1 s, up to 2 s, and the rest.
-    tel = session(kin, tmp_path, 3000, batch_ticks=100, slow_s=0.4, part_s=1.0)
-    assert [p.name for p in tel.paths] == ["recording.rrd", "recording-001.rrd",
-                                           "recording-002.rrd"]
-    assert tel.path == tel.paths[0]
-    _verify(tel.paths)
-    # One recording across the parts, each with its own static data and blueprint.
-    ids = set()
-    for p in tel.paths:
-        reader = RrdReader(p)
-        ids |= {e.recording_id for e in reader.recordings()}
-        assert len(reader.blueprints()) == 1
-        statics = {c.entity_path for c in chunks(p) if c.is_static}
-        assert {"/world", "/world/robot", "/errors/tip_mm/paper", "/motors"} <= statics
-    assert len(ids) == 1
-    # Every row exactly once: the parts add up to the unsplit recording, entity by entity.
-    total: dict[str, int] = {}
-    for p in tel.paths:
-        for k, v in rows_by_entity(p).items():
-            total[k] = total.get(k, 0) + v
-    assert total == rows_by_entity(recorded.path)
-    # Split at the multiples of part_s: every tick up to a boundary is in the part before.
-    spans = [column(p, "/motors", "Scalars:scalars")[0] for p in tel.paths]
-    assert [len(t) for t in spans] == [1501, 1000, 499]
-    assert [t.max() for t in spans[:2]] == pytest.approx([1.0, 2.0])
-    for a, b in itertools.pairwise(spans):
-        assert a.max() < b.min()
-    for p in tel.paths[1:]:  # the truth (mocap) too
-        assert column(p, "/attitude/roll_deg/truth", "Scalars:scalars")[0].min() > 0.999
+def test_the_file_is_written_without_footer_and_given_one_at_close(kin, tmp_path, monkeypatch):
+    # A file sink writing the footer keeps an index entry per chunk for the whole run
+    # (~18 MB per 1000 s): the run writes none, close() adds it with `rerun rrd migrate`.
+    made = []
+    real = rr.FileSink
 
+    def spy(path, **kw):
+        made.append(kw)
+        return real(path, **kw)
 
-def test_a_run_ending_on_a_part_boundary_opens_no_empty_part(kin, tmp_path):
-    tel = session(kin, tmp_path, 1001, t0=0.0, part_s=0.5)  # the last tick is at t = 1 s
-    assert [p.name for p in tel.paths] == ["recording.rrd", "recording-001.rrd"]
-    assert [rows_by_entity(p)["/motors"] for p in tel.paths] == [501, 500]
-    # calibration (t < 0) is in the first part, whatever its length: -3 s to 0.399 s
-    tel = session(kin, tmp_path / "neg", 3400, t0=-3.0, part_s=0.5)
-    assert len(tel.paths) == 1
-
-
-def test_part_length_defaults_and_one_file(kin, tmp_path):
-    tel = Telemetry(tmp_path / "a", kin, ESTS)
-    assert tel.part_s == T.FILE_PART_S
+    monkeypatch.setattr(rr, "FileSink", spy)
+    tel = session(kin, tmp_path, 1500, close=False)
+    assert made == [{"write_footer": False}]
+    tel.stream.flush(timeout_sec=10.0)
+    with pytest.warns(Warning, match="no footer"), pytest.raises(RuntimeError, match="footer"):
+        RrdReader(tel.path).store()  # no footer yet
     tel.close()
-    tel = session(kin, tmp_path / "b", 2000, part_s=math.inf)
-    assert [p.name for p in tel.paths] == ["recording.rrd"]
-    assert T.LIVE_PART_S < T.FILE_PART_S
-    for bad in (0.0, -1.0, math.nan):
-        with pytest.raises(ConfigError, match="part_s"):
-            Telemetry(tmp_path / "c", kin, ESTS, part_s=bad)
+    assert tel.footer_error == ""
+    _verify([tel.path])
+    assert sorted(p.name for p in tel.path.parent.iterdir()) == ["recording.rrd"]  # no backup
+    assert rows_by_entity(tel.path)["/motors"] == 1500
+
+
+def test_a_failed_footer_keeps_the_recording_as_written(kin, tmp_path, monkeypatch):
+    monkeypatch.setattr(T, "_viewer_executable", lambda: "/bin/false")
+    tel = session(kin, tmp_path, 600)
+    assert "exited with 1" in tel.footer_error
+    assert sorted(p.name for p in tel.path.parent.iterdir()) == ["recording.rrd"]
+    assert tel.path.stat().st_size > 10_000
+    tel.close()  # idempotent
+    monkeypatch.setattr(T, "_viewer_executable", lambda: "/nonexistent/rerun")
+    assert "rerun rrd migrate" in T.add_footer(tel.path)
+    monkeypatch.undo()
+    assert T.add_footer(tel.path) == ""  # adding it later works
+    _verify([tel.path])
 
 
 def test_shapes_are_at_most_shape_hz(recorded):
@@ -508,11 +489,7 @@ def test_connect_streams_to_a_local_server_and_still_writes_the_file(kin, tmp_pa
         assert tel.url == f"rerun+http://127.0.0.1:{port}/proxy"
         assert tel.link_error == ""
         assert rows_by_entity(tel.path)["/motors"] == 300
-        # A new part re-opens the viewer link beside the next file.
-        tel = session(kin, tmp_path / "parts", 500, t0=0.0, connect=str(port), part_s=0.25)
-        assert len(tel.paths) == 2 and tel.link_error == ""
-        assert [rows_by_entity(p)["/motors"] for p in tel.paths] == [251, 249]
-        _verify(tel.paths)
+        _verify([tel.path])
     finally:
         os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=10)
