@@ -10,6 +10,7 @@ payload_sweep (its stages need the whole run); durability is skipped unless
 
     .venv/bin/python bench/experiment_suite.py [--duration 8] [--full] [--durability]
         [--only NAME ...] [--set KEY=VALUE ...] [--json PATH] [--markdown PATH]
+    .venv/bin/python bench/experiment_suite.py --from-json PATH   # re-render a table
 
 Exit status 1 if any run failed or missed an artefact.
 """
@@ -94,13 +95,15 @@ def _f(v: Any, nd: int = 1) -> str:
 def table(rows: list[dict[str, Any]]) -> str:
     """A markdown table of the suite."""
     head = ("| experiment | s | tracking tip RMSE [mm] | control [mm] | roll/pitch RMS [deg] | "
-            + " | ".join(f"{e} [mm]" for e in ESTIMATORS) + " | other | paper (hardware) |")
+            + " | ".join(f"{e} [mm]" for e in ESTIMATORS)
+            + " | bend " + "/".join(ESTIMATORS) + " [mrad] | PCC floor [mm]"
+            + " | other | paper (hardware) |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         name = r["experiment"]
         rep = r.get("report")
         if rep is None:
-            lines.append(f"| {name} | | FAILED: {r.get('error', '')} | | | | | | | | "
+            lines.append(f"| {name} | | FAILED: {r.get('error', '')} | | | | | | | | | | "
                          f"{PAPER.get(name, '')} |")
             continue
         tr = rep["tracking"]
@@ -136,6 +139,8 @@ def table(rows: list[dict[str, Any]]) -> str:
             f"| {name} | {_f(rep['duration_s'], 0)} | {_f(tr['tip_rmse_mm'])} | "
             f"{_f(tr.get('tip_rmse_vs_estimate_mm'))} | {rp} | "
             + " | ".join(_f(est.get(e, {}).get("tip_rmse_mm")) for e in ESTIMATORS)
+            + " | " + "/".join(_f(est.get(e, {}).get("bend_rmse_mrad")) for e in ESTIMATORS)
+            + f" | {_f(rep.get('model', {}).get('pcc_tip_rmse_mm'))}"
             + f" | {'; '.join(other + [art])} | {PAPER.get(name, '')} |")
     return "\n".join(lines)
 
@@ -152,7 +157,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None, help="parent of the run dirs")
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--markdown", type=Path, default=None)
+    p.add_argument("--from-json", type=Path, default=None, metavar="PATH",
+                   help="re-render the table of an earlier --json (runs nothing)")
     a = p.parse_args(argv)
+    if a.from_json is not None:
+        print(table(json.loads(a.from_json.read_text())))
+        return 0
     names = sorted(x.stem for x in EXPERIMENTS.glob("*.toml"))
     if a.only:
         names = [n for n in names if n in a.only]
