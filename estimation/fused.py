@@ -318,16 +318,6 @@ class _Ekf:
         return infl
 
 
-def _rows_of(jac: ca.SX, first: int, count: int) -> list[dict[int, Any]]:
-    """Nonzero entries of rows first..first+count of an SX Jacobian."""
-    r_idx, c_idx = jac.sparsity().get_triplet()
-    out: list[dict[int, Any]] = [{} for _ in range(count)]
-    for r, c in zip(r_idx, c_idx, strict=True):
-        if first <= r < first + count:
-            out[r - first][c] = jac[r, c]
-    return out
-
-
 _SMALL = 1e-6  # theta^2 below which Taylor series are used [rad^2]
 
 
@@ -486,31 +476,35 @@ def _predict_fn(nq: int, nx: int) -> ca.Function:
                        [ca.vertcat(*x_pred), _triu_of(pp)], {"cse": True})
 
 
-def _block_fn(name: str, nx: int, h_sp: ca.Sparsity, first: int, count: int,
-              robust: bool) -> ca.Function:
-    """One IMU block update.
+def _shared_block_fn(name: str, nx: int, count: int, robust: bool) -> ca.Function:
+    """One IMU block update on dense Jacobian rows, shared by every IMU.
 
-    (x, P, x_lin, h, H, z, ok, sigma, huber_k, sigma_norm) -> (x', P', noise inflation)
+    (x, P, x_lin, h_blk, H_blk, z, ok, sigma, huber_k, sigma_norm) -> (x', P', inflation)
+
+    The same function serves every IMU (its rows are an input), so the
+    generated C holds it once: per-IMU specialised copies made the update about
+    1 MB of code, which the plant step evicted from the caches between ticks.
     """
     x = ca.SX.sym("x", nx)
     p_vec = ca.SX.sym("P", nx * (nx + 1) // 2)
     x_lin = ca.SX.sym("x_lin", nx)
-    h = ca.SX.sym("h", h_sp.size1())
-    jac = ca.SX.sym("H", h_sp)
+    h = ca.SX.sym("h", count)
+    jac = ca.SX.sym("H", count, nx)
     z = ca.SX.sym("z", count)
     ok = ca.SX.sym("ok")
     sigma = ca.SX.sym("sigma")
     k_h = ca.SX.sym("huber_k")
     s_norm = ca.SX.sym("sigma_norm")
     ekf = _Ekf(list(x.nz), _sym_p(p_vec, nx), list(x_lin.nz))
-    resid = [z[k] - h[first + k] for k in range(count)]
+    resid = [z[k] - h[k] for k in range(count)]
     rob = None
     if robust:
         # Specific-force norm against the predicted one: independent of tilt,
         # so it flags unmodelled accelerations even while P is still large.
-        dev = ca.norm_2(z) - ca.norm_2(h[first : first + count])
+        dev = ca.norm_2(z) - ca.norm_2(h)
         rob = (k_h, 1.0 + (dev / s_norm) ** 2)
-    infl = ekf.block_update(_rows_of(jac, first, count), resid, [sigma**2] * count, ok, rob)
+    rows = [{k: jac[r, k] for k in range(nx)} for r in range(count)]
+    infl = ekf.block_update(rows, resid, [sigma**2] * count, ok, rob)
     return ca.Function(name, [x, p_vec, x_lin, h, jac, z, ok, sigma, k_h, s_norm],
                        [ca.vertcat(*ekf.x), _triu_of(ekf.p), infl], {"cse": True})
 
@@ -624,21 +618,23 @@ def build_step(kin: Kinematics) -> ca.Function:
                                          th["sigma_bias_walk"], th["sigma_mount_walk"])
     model = measurement_model(kin)
     h, jac = model(x_pred, mount, f0, g_base)
-    h_sp = model.sparsity_out(1)
     x, p = x_pred, p_pred
+    # one robust block serves the gyros too: with huber_k and sigma_norm at 1e30
+    # their weighting is exactly 1, and the C holds a single copy
+    block = _shared_block_fn("fused_block", nx, 3, robust=True)
     for i in range(n):
-        gyro = _block_fn(f"fused_gyro{i}", nx, h_sp, 6 * i, 3, robust=False)
         y_g = y[6 * i : 6 * i + 3]
         # scale and cross-axis errors grow with the rate: without this term a
         # push's rate burst, which the PCC model cannot follow exactly, drove the
         # mounting and bias states (push_disturbance: 21 mm after push 4, now 10)
         s_g = ca.sqrt(th["sigma_gyro"] ** 2 + (th["gyro_scale_noise"] * ca.norm_2(y_g)) ** 2)
-        x, p, _ = gyro(x, p, x_pred, h, jac, y_g, ok[i], s_g, 0.0, 1.0)
+        x, p, _ = block(x, p, x_pred, h[6 * i : 6 * i + 3],
+                        ca.densify(jac[6 * i : 6 * i + 3, :]), y_g, ok[i], s_g, 1e30, 1e30)
     infl = []
     for i in range(n):
-        acc = _block_fn(f"fused_acc{i}", nx, h_sp, 6 * i + 3, 3, robust=True)
-        x, p, w = acc(x, p, x_pred, h, jac, y[6 * i + 3 : 6 * i + 6], ok[i], th["sigma_acc"],
-                      th["huber_k"], th["sigma_acc_norm"])
+        r = slice(6 * i + 3, 6 * i + 6)
+        x, p, w = block(x, p, x_pred, h[r], ca.densify(jac[r, :]), y[r], ok[i], th["sigma_acc"],
+                        th["huber_k"], th["sigma_acc_norm"])
         infl.append(w * ok[i])
     x, p = _prior_fn(nq, nx)(x, p, q_t, k_prior, a_ok, th["sigma_tendon_prior"])
     # Nothing usable: keep the state exactly (the caller carries dt over).
@@ -656,8 +652,12 @@ def build_step(kin: Kinematics) -> ca.Function:
 
 
 #: Compiler flags for the generated C (measured on 2 shared cores, 3 sections):
-#: -O1 compiles in ~8 s, once per robot and version (cached), and runs an
-#: update in ~20 us; -O0 compiles in ~3 s but runs in ~40 us.
+#: -O1 compiles in ~8 s, once per robot and version (cached); -O0 compiles in
+#: ~3 s but runs about 2x slower. With one block function shared by all six
+#: IMU blocks the library is 0.46 MB (1.06 MB with per-IMU copies): 40 us per
+#: update on its own (30 before), but the control tick with fused feedback
+#: fell from 252 to 133 us median, the smaller code surviving the plant step
+#: in the caches (docs/control.md).
 CFLAGS: tuple[str, ...] = ("-O1",)
 BACKENDS = ("auto", "c", "vm")
 _CACHE: dict[tuple[str, str], tuple[ca.Function, str]] = {}
