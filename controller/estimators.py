@@ -42,7 +42,13 @@ from numpy.typing import NDArray
 
 from estimation.compiled import FastFunction, compile_native
 from estimation.fused import FusedEstimator, FusedParams, frame_arrays
-from estimation.imu_ekf import PaperEkf, TdcrFilter, _StreamingFilter, input_status
+from estimation.imu_ekf import (
+    PaperEkf,
+    TdcrFilter,
+    TdcrFilterParams,
+    _StreamingFilter,
+    input_status,
+)
 from estimation.kinematics import Kinematics
 from estimation.multi_imu import MultiImuShape, shape_expression
 from estimation.tendon import TendonEstimator
@@ -54,6 +60,13 @@ Array = NDArray[np.float64]
 
 #: Estimator names, in report order.
 ESTIMATORS = ("tendon", "paper", "tdcr", "fused")
+
+#: The bank subtracts each gyro's mean over the static window, so what bias is
+#: left is the window's noise and the slow drift: the tdcr filters start with
+#: 0.01 deg/s of bias uncertainty, not the 0.5 deg/s of an unknown turn-on bias.
+#: With 0.5 they learned spurious biases of up to 16 mrad/s from the robot's
+#: motion (full-length suite: figure-8 9.7 -> 1.1 mm, spiral 18.8 -> 4.5 mm).
+BANK_TDCR_PARAMS = TdcrFilterParams(bias_sigma_init=math.radians(0.01))
 
 
 class FeedbackImuStep:
@@ -173,7 +186,7 @@ class EstimatorBank:
         self.n = n
         self.feedback = feedback
         self.paper_filters = [PaperEkf() for _ in range(n)]
-        self.tdcr_filters = [TdcrFilter() for _ in range(n)]
+        self.tdcr_filters = [TdcrFilter(BANK_TDCR_PARAMS) for _ in range(n)]
         self.paper_shape = MultiImuShape(n, desc.gravity_in_base)
         self.tdcr_shape = MultiImuShape(n, desc.gravity_in_base)
         self.tendon = TendonEstimator(kin.motor_matrix)
