@@ -27,20 +27,11 @@ from controller.metrics import (
     z_axis_of_quat,
 )
 from estimation.kinematics import Kinematics
+from estimation.multi_imu import quat_to_rot
 from hardware.messages import GroundTruth
 from trajectories.base import Reference
 
 Array = NDArray[np.float64]
-
-
-def _rot_of_quat(q: Any) -> Array:
-    """Rotation matrix of a unit quaternion (w, x, y, z)."""
-    w, x, y, z = (float(v) for v in q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
 
 
 class Trace:
@@ -207,7 +198,7 @@ class Evaluator:
         prev = np.eye(3)
         q = self._q_true
         for i, j in enumerate(self._ends):
-            rot = _rot_of_quat(gt.disks[j].quat)
+            rot = quat_to_rot(np.asarray(gt.disks[j].quat))
             z = prev.T @ rot[:, 2]
             th = math.atan2(math.hypot(z[0], z[1]), z[2])
             ph = math.atan2(z[1], z[0])
