@@ -58,15 +58,6 @@ class CorrectionFilter:
         """The filtered correction LP(q_hat - q_cmd) after the last update [rad]."""
         return self._d2
 
-    def reset(self, correction: Array | None = None) -> None:
-        """Start both stages at ``correction`` (default zero) [rad]."""
-        if correction is None:
-            self._d1.fill(0.0)
-            self._d2.fill(0.0)
-        else:
-            self._d1[:] = correction
-            self._d2[:] = correction
-
     def update(self, q_hat: Array, q_cmd: Array) -> Array:
         """Advance one period and return q_fb (a view, valid until the next call).
 

@@ -476,7 +476,7 @@ def _predict_fn(nq: int, nx: int) -> ca.Function:
                        [ca.vertcat(*x_pred), _triu_of(pp)], {"cse": True})
 
 
-def _shared_block_fn(name: str, nx: int, count: int, robust: bool) -> ca.Function:
+def _shared_block_fn(name: str, nx: int, count: int) -> ca.Function:
     """One IMU block update on dense Jacobian rows, shared by every IMU.
 
     (x, P, x_lin, h_blk, H_blk, z, ok, sigma, huber_k, sigma_norm) -> (x', P', inflation)
@@ -497,12 +497,11 @@ def _shared_block_fn(name: str, nx: int, count: int, robust: bool) -> ca.Functio
     s_norm = ca.SX.sym("sigma_norm")
     ekf = _Ekf(list(x.nz), _sym_p(p_vec, nx), list(x_lin.nz))
     resid = [z[k] - h[k] for k in range(count)]
-    rob = None
-    if robust:
-        # Specific-force norm against the predicted one: independent of tilt,
-        # so it flags unmodelled accelerations even while P is still large.
-        dev = ca.norm_2(z) - ca.norm_2(h)
-        rob = (k_h, 1.0 + (dev / s_norm) ** 2)
+    # Specific-force norm against the predicted one: independent of tilt, so
+    # it flags unmodelled accelerations even while P is still large (callers
+    # pass huber_k = sigma_norm = 1e30 for unit weighting).
+    dev = ca.norm_2(z) - ca.norm_2(h)
+    rob = (k_h, 1.0 + (dev / s_norm) ** 2)
     rows = [{k: jac[r, k] for k in range(nx)} for r in range(count)]
     infl = ekf.block_update(rows, resid, [sigma**2] * count, ok, rob)
     return ca.Function(name, [x, p_vec, x_lin, h, jac, z, ok, sigma, k_h, s_norm],
@@ -621,7 +620,7 @@ def build_step(kin: Kinematics) -> ca.Function:
     x, p = x_pred, p_pred
     # one robust block serves the gyros too: with huber_k and sigma_norm at 1e30
     # their weighting is exactly 1, and the C holds a single copy
-    block = _shared_block_fn("fused_block", nx, 3, robust=True)
+    block = _shared_block_fn("fused_block", nx, 3)
     for i in range(n):
         y_g = y[6 * i : 6 * i + 3]
         # scale and cross-axis errors grow with the rate: without this term a
