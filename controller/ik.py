@@ -55,6 +55,7 @@ holds the last command (dq = 0), sets ``ok`` False and is counted.
 from __future__ import annotations
 
 import math
+import signal
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
@@ -97,6 +98,7 @@ JACOBIAN_AT = ("estimate", "command")
 
 _SOLVED = int(osqp.SolverStatus.OSQP_SOLVED.value)
 _SOLVED_INACCURATE = int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE.value)
+_SIGINT = int(osqp.SolverStatus.OSQP_SIGINT.value)
 
 
 class IkReference(NamedTuple):
@@ -947,11 +949,19 @@ class IkSolver:
         self._fin.eval()
         return float(self._fin_out[-2]), float(self._fin_out[-1])
 
+    def _solve_once(self) -> None:
+        self._solver.solve()
+        if int(self._solver.info.status_val) == _SIGINT:
+            # OSQP listens for SIGINT during a solve and swallows it (status
+            # "interrupted"): hand the Ctrl-C back to Python's handler, so the
+            # run stops with a partial report instead of counting a QP failure.
+            signal.raise_signal(signal.SIGINT)
+
     def _solve(self) -> tuple[int, int, bool]:
         s = self._solver
         tol = self.tuning.tolerance
         dual_tol = self.tuning.polish_dual_tolerance
-        s.solve()
+        self._solve_once()
         info = s.info
         code = int(info.status_val)
         iters = int(info.iter)
@@ -965,8 +975,10 @@ class IkSolver:
             # Polishing missed the active set: tighten and go on from here.
             self.retries += 1
             s.update_settings(self._retry_settings)
-            s.solve()
-            s.update_settings(self._settings)
+            try:
+                self._solve_once()
+            finally:
+                s.update_settings(self._settings)
             info = s.info
             code = int(info.status_val)
             iters += int(info.iter)

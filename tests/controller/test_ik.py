@@ -545,3 +545,45 @@ def test_tension_limit_keeps_every_tendon_taut_and_within_the_motor(elastic_kin,
     assert lo >= tp.min_tension - 1e-6 and hi <= tp.max_tension + 1e-6
     # it did press on a bound: the tension limit is what stopped the motion
     assert min(lo - tp.min_tension, tp.max_tension - hi) < 1e-3
+
+
+class _InterruptedSolver:
+    """The IK's OSQP solver, except that its solves end as a Ctrl-C would."""
+
+    def __init__(self, real) -> None:
+        self._real = real
+
+    def __getattr__(self, name):
+        return getattr(self._real, name)
+
+    def solve(self):
+        self._real.solve()
+
+    @property
+    def info(self):
+        import types
+
+        info = self._real.info
+        return types.SimpleNamespace(**{k: getattr(info, k) for k in dir(info)
+                                        if not k.startswith("_")} | {"status_val": 10})
+
+
+def test_a_solve_interrupted_by_ctrl_c_raises_keyboard_interrupt(kin):
+    """OSQP takes a SIGINT that lands inside a solve for itself (status
+    "interrupted", measured with osqp 1.1.3 on a long solve). The IK hands it
+    back to Python, so the run stops with a partial report instead of holding
+    the command and counting a QP failure."""
+    import signal
+
+    ik = IkSolver(kin, default_tasks(), default_limits(), DT, codegen=False)
+    q = np.array([0.2, 0.1, 0.0, -0.1, 0.3, 0.0])
+    ref = IkReference(kin.tip(q)[0] + 0.01, np.zeros(3))
+    assert ik.step(q, None, ref, q).ok
+    ik._solver = _InterruptedSolver(ik._solver)
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            ik.step(q, None, ref, q)
+    finally:
+        signal.signal(signal.SIGINT, old)
+    assert ik.failures == 0
